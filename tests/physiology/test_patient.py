@@ -101,6 +101,10 @@ def test_frame_round_trip_and_parquet(summary, tmp_path):
     np.testing.assert_array_equal(sub["ppf_v1"], cohort["ppf_v1"][[3, 7]])
     with pytest.raises(ValueError, match="lacks columns"):
         PatientCohort.from_frame(df.drop(columns=["ppf_v1"]))
+    # a cohort file written before the BIS display smoothing existed had none
+    old = PatientCohort.from_frame(df.drop(columns=["bis_smoothing_s"]))
+    np.testing.assert_array_equal(old["bis_smoothing_s"], 0.0)
+    assert np.all(cohort["bis_smoothing_s"] == 15.0)
 
 
 def test_same_seed_same_cohort(summary):

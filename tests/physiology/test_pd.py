@@ -8,6 +8,7 @@ import pytest
 from vdmadrl.physiology.pd import (
     HemoConstants,
     Hemodynamics,
+    SmoothedOU,
     StimulusEvents,
     body_temperature,
     bouillon_bis,
@@ -178,3 +179,38 @@ def test_ou_noise_statistics_do_not_depend_on_the_step():
     for x in (a, b):
         assert x.std() == pytest.approx(sd, rel=0.02)
         assert np.corrcoef(x0, x)[0, 1] == pytest.approx(np.exp(-30 / tau), abs=0.02)
+
+
+@pytest.mark.parametrize("smooth_s", [15.0, 20.0, 0.0])  # 20 = tau: the degenerate formula
+def test_smoothed_ou_matches_its_closed_form_at_any_step(smooth_s):
+    rng = np.random.default_rng(1)
+    n, sd, tau, lag = 60000, 4.0, 20.0, 30.0
+    ou = SmoothedOU(np.full(n, sd), np.full(n, tau), np.full(n, smooth_s))
+    x0, y0 = ou.stationary(rng.standard_normal((2, n)))
+    x1, y1 = x0, y0
+    step1 = ou.coefficients(1.0)
+    for _ in range(int(lag)):  # 30 steps of 1 s against one step of 30 s
+        x1, y1 = ou.step(x1, y1, step1, *rng.standard_normal((2, n)))
+    x30, y30 = ou.step(x0, y0, ou.coefficients(lag), *rng.standard_normal((2, n)))
+    shown_sd = sd * np.sqrt(tau / (tau + smooth_s))
+    if smooth_s == 0.0:
+        acf = np.exp(-lag / tau)
+        np.testing.assert_array_equal(x0, y0)
+    elif smooth_s == tau:
+        acf = (1 + lag / tau) * np.exp(-lag / tau)
+    else:
+        acf = (tau * np.exp(-lag / tau) - smooth_s * np.exp(-lag / smooth_s)) / (tau - smooth_s)
+    for x, y in ((x1, y1), (x30, y30)):
+        assert x.std() == pytest.approx(sd, rel=0.02)
+        assert y.std() == pytest.approx(shown_sd, rel=0.02)
+        assert np.corrcoef(y0, y)[0, 1] == pytest.approx(acf, abs=0.015)
+        assert np.corrcoef(x0, x)[0, 1] == pytest.approx(np.exp(-lag / tau), abs=0.015)
+    if smooth_s:  # the smoothed noise changes less from one 30-s sample to the next
+        assert np.std(y30 - y0) < 0.7 * np.std(x30 - x0)
+
+
+def test_smoothed_ou_rejects_bad_parameters():
+    with pytest.raises(ValueError, match="tau_s > 0"):
+        SmoothedOU(4.0, 0.0, 15.0)
+    with pytest.raises(ValueError, match="smooth_s >= 0"):
+        SmoothedOU(4.0, 20.0, -1.0)

@@ -13,6 +13,7 @@ from vdmadrl.physiology.simulate import (
     SIGNALS_30S,
     SIM_OUTPUTS,
     Scenario,
+    TruePatientDynamics,
     TruePatientSim,
     cohort_statistics,
     simulate_cases,
@@ -107,6 +108,27 @@ def test_true_patient_sim_replays_the_1s_engine(small):
         assert np.median(err[k]) < 0.01 and np.quantile(err[k], 0.95) < 0.15, k
     assert np.allclose(obs["bt"], res["bt"][:, 30 * (n - 1)], atol=1e-4)
     assert np.array_equal(obs["rr"], res["rr"][:, 30 * (n - 1)])
+
+
+def test_displayed_bis_noise_is_the_monitor_smoothed_noise_at_any_step():
+    summary = load_cohort_summary()
+    n = 4000
+    cohort = sample_cohort(summary, "general", n, np.random.default_rng(4))
+    dyn = TruePatientDynamics(cohort, Scenario.neutral(n))
+    zero = np.zeros(n)
+    ends = []
+    for dt, steps in ((1.0, 60), (30.0, 2)):
+        state = dyn.initial_state(np.random.default_rng(8))
+        start = state.noise[:, 0].copy()
+        for _ in range(steps):
+            dyn.advance(state, dt, zero, zero, np.random.default_rng(int(dt) + _))
+        ends.append((start, state.noise[:, 0]))
+    shown = 4.0 * np.sqrt(20.0 / 35.0)  # raw SD 4, tau 20 s, 15-s smoothing: ~3.0
+    for start, end in ends:
+        assert start.std() == pytest.approx(shown, rel=0.05)
+        assert end.std() == pytest.approx(shown, rel=0.05)
+        acf60 = (20 * np.exp(-60 / 20) - 15 * np.exp(-60 / 15)) / 5
+        assert np.corrcoef(start, end)[0, 1] == pytest.approx(acf60, abs=0.05)
 
 
 def test_true_patient_sim_display_is_the_nominal_model():

@@ -156,7 +156,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("stim_c50r", "ng/mL", "remifentanil Ce blocking half the response, 2.0", 0.3,
               "assumption", "pd"),
     # --- measurement noise [assumption] ---
-    ParamSpec("bis_noise_sd", "BIS", "SD of the BIS OU noise, 4 (vitaldb.md §7.4: 3-5)", 0.2,
+    ParamSpec("bis_noise_sd", "BIS", "SD of the raw BIS OU noise, 4 (vitaldb.md §7.4: 3-5)", 0.2,
               "assumption", "pd"),
 )
 """Every sampled true-patient parameter; ``PatientCohort.params`` has one ``(B,)`` array each."""
@@ -181,8 +181,15 @@ class CohortConfig:
         e0, stim_bis, stim_map, stim_hr, stim_c50r, bis_noise_sd: typical values.
         stim_max_block: the largest fraction of a stimulus response remifentanil can block.
         c50p_drift_sd, c50p_drift_tau_s: slow intra-patient Ornstein-Uhlenbeck drift of
-            ln C50p (``pkpd.md`` §4.10: SD ~0.1, τ 20-40 min).
-        bis_noise_tau_s: time constant of the BIS noise (pkpd.md §4.11: 10-30 s).
+            ln C50p (``pkpd.md`` §4.10 suggests SD ~0.1, τ 20-40 min). **[assumption]** SD
+            0.2, τ 20 min: with the monitor's smoothing the displayed BIS is quieter, and this
+            drift keeps the time in BIS 40-60 of manual TCI (`data synth --report`, 200
+            General cases: median 0.75 [IQR 0.61-0.90]; Besch 2021 manual arm 74 [54-81] %,
+            Liu 2006 70 ± 21 %) where SD 0.1, τ 30 min gives 0.86.
+        bis_noise_tau_s: time constant of the raw BIS noise (pkpd.md §4.11: 10-30 s).
+        bis_smoothing_s: the BIS monitor's display smoothing (s; 0 = none): the displayed
+            noise SD is ``bis_noise_sd·sqrt(τ/(τ + smoothing))`` = 3.0 by default, the
+            ``pkpd.md`` §4.11 value (:class:`~vdmadrl.physiology.pd.SmoothedOU`).
         mbp_noise_sd, hr_noise_sd, vital_noise_tau_s: noise of MAP (mmHg) and HR (/min).
         hemo: population constants of the hemodynamic model.
     """
@@ -201,8 +208,9 @@ class CohortConfig:
     stim_max_block: float = 0.7
     bis_noise_sd: float = 4.0
     bis_noise_tau_s: float = 20.0
-    c50p_drift_sd: float = 0.1
-    c50p_drift_tau_s: float = 1800.0
+    bis_smoothing_s: float = 15.0
+    c50p_drift_sd: float = 0.2
+    c50p_drift_tau_s: float = 1200.0
     mbp_noise_sd: float = 1.5
     hr_noise_sd: float = 1.0
     vital_noise_tau_s: float = 30.0
@@ -217,8 +225,10 @@ class CohortConfig:
 # The cohort
 # --------------------------------------------------------------------------------------
 
-_CONST_COLUMNS = ("bis_noise_tau_s", "c50p_drift_sd", "c50p_drift_tau_s", "mbp_noise_sd",
-                  "hr_noise_sd", "vital_noise_tau_s", "stim_max_block")
+_CONST_COLUMNS = ("bis_noise_tau_s", "bis_smoothing_s", "c50p_drift_sd", "c50p_drift_tau_s",
+                  "mbp_noise_sd", "hr_noise_sd", "vital_noise_tau_s", "stim_max_block")
+_LEGACY_DEFAULTS = {"bis_smoothing_s": 0.0}
+"""Columns added after a cohort format was in use, with the value older files meant."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -228,8 +238,9 @@ class PatientCohort:
     Attributes:
         covariates: age, weight, height, sex.
         params: one ``(B,)`` float array per name in :data:`PARAMETERS`, plus the per-patient
-            constants ``bis_noise_tau_s``, ``c50p_drift_sd``, ``c50p_drift_tau_s``,
-            ``mbp_noise_sd``, ``hr_noise_sd``, ``vital_noise_tau_s``, ``stim_max_block``.
+            constants ``bis_noise_tau_s``, ``bis_smoothing_s``, ``c50p_drift_sd``,
+            ``c50p_drift_tau_s``, ``mbp_noise_sd``, ``hr_noise_sd``, ``vital_noise_tau_s``,
+            ``stim_max_block``.
         department: ``(B,)`` "general" / "thoracic" (or any label).
         asa: ``(B,)`` ASA physical status (float, as in VitalDB's table).
         ppf_model, rftn_model: the true PK models the ``ppf_*``/``rftn_*`` values belong to.
@@ -328,7 +339,12 @@ class PatientCohort:
 
     @classmethod
     def from_frame(cls, df: pd.DataFrame) -> PatientCohort:
-        """Inverse of :meth:`to_frame` (extra columns are ignored)."""
+        """Inverse of :meth:`to_frame` (extra columns are ignored).
+
+        A frame written before a column of ``_LEGACY_DEFAULTS`` existed gets that column's
+        old meaning (cohorts simulated before the BIS display smoothing have none).
+        """
+        df = df.assign(**{k: v for k, v in _LEGACY_DEFAULTS.items() if k not in df.columns})
         need = ["age", "sex", "weight", "height", "asa", "department", "ppf_model",
                 "rftn_model", *PARAM_NAMES, *_CONST_COLUMNS]
         missing = [c for c in need if c not in df.columns]
@@ -417,7 +433,8 @@ def true_patients(
         params[spec.name] = typ[spec.name] * np.exp(omegas[spec.name] * eta)
     params["bis_e0"] = np.minimum(params["bis_e0"], 99.0)
     one = np.ones(len(cov))
-    params.update(bis_noise_tau_s=cfg.bis_noise_tau_s * one, c50p_drift_sd=cfg.c50p_drift_sd
+    params.update(bis_noise_tau_s=cfg.bis_noise_tau_s * one,
+                  bis_smoothing_s=cfg.bis_smoothing_s * one, c50p_drift_sd=cfg.c50p_drift_sd
                   * one, c50p_drift_tau_s=cfg.c50p_drift_tau_s * one,
                   mbp_noise_sd=cfg.mbp_noise_sd * one, hr_noise_sd=cfg.hr_noise_sd * one,
                   vital_noise_tau_s=cfg.vital_noise_tau_s * one,

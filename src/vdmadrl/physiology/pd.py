@@ -27,6 +27,8 @@ BT, RR
 Noise
     :func:`ou_step`: an Ornstein-Uhlenbeck (continuous-time AR(1)) process, exactly
     discretized, so the noise statistics do not depend on the step length.
+    :class:`SmoothedOU`: an OU process seen through a first-order smoothing filter (the
+    BIS monitor's display smoothing), also exactly discretized.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ __all__ = [
     "BOUILLON_2004",
     "HemoConstants",
     "Hemodynamics",
+    "SmoothedOU",
     "StimulusEvents",
     "body_temperature",
     "bouillon_bis",
@@ -447,3 +450,80 @@ def ou_step(x: np.ndarray, dt_s: float, tau_s: np.ndarray | float, sd: np.ndarra
     """
     rho = np.exp(-dt_s / np.asarray(tau_s, dtype=np.float64))
     return x * rho + np.asarray(sd, dtype=np.float64) * np.sqrt(1.0 - rho**2) * z
+
+
+@dataclass(frozen=True)
+class SmoothedOU:
+    """A zero-mean OU process ``x`` (SD ``sd``, time constant ``tau_s``) seen through a
+    first-order smoothing filter ``y`` (time constant ``smooth_s``), exactly discretized.
+
+    dx = -x/τ dt + sd·sqrt(2/τ) dW and dy = (x - y)/τ_f dt. This is the BIS monitor's noise:
+    the raw index ``x`` fluctuates from one EEG epoch to the next and the monitor displays a
+    smoothed index (BIS monitors average over a selectable 10/15/30-s window, 15 s by
+    default **[unverified]**: manufacturer's documentation; ``pkpd.md`` §4.11 lists the
+    smoothing among the BIS measurement effects). A moving average of width W is modelled by
+    its first-order equivalent τ_f = W; the drug signal itself is not filtered again here,
+    because the Eleveld BIS delay was fitted on the displayed (already smoothed) BIS.
+
+    Stationary moments: var x = sd², cov(x, y) = var y = sd²·τ/(τ + τ_f), so the displayed SD
+    is ``sd·sqrt(τ/(τ + τ_f))``; the displayed autocorrelation at lag h is
+    (τ·e^(-h/τ) - τ_f·e^(-h/τ_f))/(τ - τ_f). With ``smooth_s = 0`` ``y = x`` (plain OU).
+
+    Attributes:
+        sd, tau_s, smooth_s: ``(B,)`` arrays (or scalars) of the raw noise SD, its time
+            constant (s) and the smoothing time constant (s, >= 0).
+    """
+
+    sd: np.ndarray
+    tau_s: np.ndarray
+    smooth_s: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name in ("sd", "tau_s", "smooth_s"):
+            object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=np.float64))
+        if np.any(self.tau_s <= 0) or np.any(self.smooth_s < 0) or np.any(self.sd < 0):
+            raise ValueError("SmoothedOU needs tau_s > 0, smooth_s >= 0 and sd >= 0")
+
+    @property
+    def displayed_var_fraction(self) -> np.ndarray:
+        """var y / sd² = τ/(τ + τ_f)."""
+        return self.tau_s / (self.tau_s + self.smooth_s)
+
+    def stationary(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A stationary draw ``(x, y)`` from two standard-normal arrays ``z = (z0, z1)``."""
+        r = self.displayed_var_fraction
+        x = self.sd * z[0]
+        y = r * x + self.sd * np.sqrt(r * (1.0 - r)) * z[1]
+        return x, y
+
+    def coefficients(self, dt_s: float) -> tuple[np.ndarray, ...]:
+        """``(a, c, b, l11, l21, l22)``: x' = a·x + l11·z0, y' = c·x + b·y + l21·z0 + l22·z1.
+
+        The transition is exp(F·dt) of F = [[-1/τ, 0], [1/τ_f, -1/τ_f]]; the step covariance
+        Q = P - A·P·Aᵀ (P the stationary covariance) and (l11, l21, l22) its Cholesky factor.
+        """
+        dt = float(dt_s)
+        tau, tf = np.broadcast_arrays(self.tau_s, self.smooth_s)
+        a = np.exp(-dt / tau)
+        smooth = tf > 0
+        tf_safe = np.where(smooth, tf, 1.0)
+        b = np.where(smooth, np.exp(-dt / tf_safe), 0.0)
+        near = np.abs(tau - tf) < 1e-9 * tau
+        c = np.where(near, dt / tf_safe * b, tau * (a - b) / np.where(near, 1.0, tau - tf))
+        c = np.where(smooth, c, a)
+        var = self.sd**2
+        r = self.displayed_var_fraction
+        q11 = var * (1.0 - a**2)
+        q21 = var * (r - a * (c + r * b))
+        q22 = var * (r - (c**2 + 2.0 * c * b * r + b**2 * r))
+        l11 = np.sqrt(q11)
+        l21 = np.where(l11 > 0, q21 / np.where(l11 > 0, l11, 1.0), 0.0)
+        l22 = np.sqrt(np.maximum(q22 - l21**2, 0.0))
+        return a, c, b, l11, l21, l22
+
+    @staticmethod
+    def step(x: np.ndarray, y: np.ndarray, coef: tuple[np.ndarray, ...],
+             z0: np.ndarray, z1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One exact step with :meth:`coefficients` ``coef``; returns ``(x', y')``."""
+        a, c, b, l11, l21, l22 = coef
+        return a * x + l11 * z0, c * x + b * y + l21 * z0 + l22 * z1

@@ -20,10 +20,12 @@ value plus measurement noise, BIS clipped to 0-100), ``bis_true``, ``mbp_true``,
 never the patient's true concentrations (which are ``true_ppf_ce`` etc. in
 :func:`simulate_cases`'s output for diagnostics).
 
-Noise and drift: BIS noise is an OU process (SD ~4, τ 20 s), MAP/HR noise OU (1.5 mmHg,
-1 /min, τ 30 s), and ln C50p drifts as OU (SD 0.1, τ 30 min); all exactly discretized, so
-their statistics do not depend on the step length. Draws come from one generator per
-driver, in a fixed order, so a seed gives the same result on the same machine.
+Noise and drift: the raw BIS index noise is an OU process (SD ~4, τ 20 s) that the monitor
+displays through its 15-s smoothing (:class:`~vdmadrl.physiology.pd.SmoothedOU`: displayed
+SD ~3), MAP/HR noise OU (1.5 mmHg, 1 /min, τ 30 s), and ln C50p drifts as OU (SD 0.2,
+τ 20 min); all exactly discretized, so their statistics do not depend on the step length.
+Draws come from one generator per driver, in a fixed order, so a seed gives the same result
+on the same machine.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ import pandas as pd
 from vdmadrl.physiology.clinician import ClinicianStyle, SyntheticClinician
 from vdmadrl.physiology.patient import PatientCohort
 from vdmadrl.physiology.pd import (
+    SmoothedOU,
     StimulusEvents,
     body_temperature,
     bouillon_bis,
@@ -344,7 +347,9 @@ class TruePatientState:
             in ug/mL / ng/mL).
         x_hemo: ``(B, 3)`` TPR, SV*, HR* at ``t_hemo_s``.
         c50_drift: ``(B,)`` OU drift of ln C50p.
-        noise: ``(B, 3)`` OU measurement noise of BIS, MAP, HR.
+        noise: ``(B, 3)`` measurement noise of BIS (as displayed, i.e. smoothed), MAP, HR.
+        bis_raw_noise: ``(B,)`` the raw (unsmoothed) BIS index noise behind ``noise[:, 0]``
+            (:class:`~vdmadrl.physiology.pd.SmoothedOU`).
         t_hemo_s: time of ``x_hemo`` (the hemodynamics advance in steps of at least
             ``TruePatientDynamics.hemo_step_s``).
         eff_hemo: the drug effects of the true plasma concentrations at ``t_hemo_s``
@@ -358,6 +363,7 @@ class TruePatientState:
     x_hemo: np.ndarray
     c50_drift: np.ndarray
     noise: np.ndarray
+    bis_raw_noise: np.ndarray
     t_hemo_s: float
     eff_hemo: tuple[np.ndarray, np.ndarray]
 
@@ -385,9 +391,10 @@ class TruePatientDynamics:
         self.hemo = cohort.hemodynamics()
         p = cohort.params
         self._p = p
-        self._noise_sd = np.stack([p["bis_noise_sd"], p["mbp_noise_sd"], p["hr_noise_sd"]], 1)
-        self._noise_tau = np.stack([p["bis_noise_tau_s"], p["vital_noise_tau_s"],
-                                    p["vital_noise_tau_s"]], 1)
+        self._bis_noise = SmoothedOU(p["bis_noise_sd"], p["bis_noise_tau_s"],
+                                     p["bis_smoothing_s"])
+        self._noise_sd = np.stack([p["mbp_noise_sd"], p["hr_noise_sd"]], 1)
+        self._noise_tau = np.stack([p["vital_noise_tau_s"], p["vital_noise_tau_s"]], 1)
         ev = scenario.events
         self._ev = tuple(np.ascontiguousarray(getattr(ev, k)) for k in _EV)
         self._stim = np.empty(len(cohort))
@@ -403,11 +410,14 @@ class TruePatientDynamics:
         hemodynamics at the fixed point of the stress effect left at ``t_s``)."""
         B = len(self)
         drift = self._p["c50p_drift_sd"] * rng.standard_normal(B)
-        noise = self._noise_sd * rng.standard_normal((B, 3))
+        z = rng.standard_normal((B, 4))
+        bis_raw, bis_shown = self._bis_noise.stationary((z[:, 0], z[:, 1]))
+        noise = np.column_stack([bis_shown, self._noise_sd * z[:, 2:]])
         return TruePatientState(t_s=float(t_s), x_ppf=self.sys_ppf.zeros(),
                                 x_rftn=self.sys_rftn.zeros(),
                                 x_hemo=self.hemo.awake_state(self.tde_fraction(t_s)),
-                                c50_drift=drift, noise=noise, t_hemo_s=float(t_s),
+                                c50_drift=drift, noise=noise, bis_raw_noise=bis_raw,
+                                t_hemo_s=float(t_s),
                                 eff_hemo=self.hemo.effects(np.zeros(B), np.zeros(B)))
 
     def _ou_coefficients(self, dt_s: float) -> tuple[np.ndarray, ...]:
@@ -417,7 +427,7 @@ class TruePatientDynamics:
             rho_d = np.exp(-dt_s / p["c50p_drift_tau_s"])
             rho_n = np.exp(-dt_s / self._noise_tau)
             hit = (rho_d, p["c50p_drift_sd"] * np.sqrt(1 - rho_d**2), rho_n,
-                   self._noise_sd * np.sqrt(1 - rho_n**2))
+                   self._noise_sd * np.sqrt(1 - rho_n**2), self._bis_noise.coefficients(dt_s))
             self._ou[dt_s] = hit
         return hit
 
@@ -429,8 +439,9 @@ class TruePatientDynamics:
                 u_rftn_ug_s: np.ndarray, rng: np.random.Generator) -> TruePatientState:
         """Advance ``state`` in place by ``dt_s`` under constant infusions; returns it.
 
-        Draws one ``(B, 4)`` standard normal block per call (C50 drift, BIS/MAP/HR noise;
-        the exact OU update of :func:`vdmadrl.physiology.pd.ou_step`).
+        Draws one ``(B, 5)`` standard normal block per call (C50 drift; raw and displayed
+        BIS noise, :class:`~vdmadrl.physiology.pd.SmoothedOU`; MAP/HR noise, the exact OU
+        update of :func:`vdmadrl.physiology.pd.ou_step`).
         """
         dt_s = float(dt_s)
         state.x_ppf = self.sys_ppf.step(state.x_ppf, u_ppf_mg_s, dt_s)
@@ -446,10 +457,13 @@ class TruePatientDynamics:
                 self.tde_fraction(state.t_s))
             state.eff_hemo = eff1
             state.t_hemo_s = state.t_s
-        z = rng.standard_normal((len(self), 4))
-        rho_d, s_d, rho_n, s_n = self._ou_coefficients(dt_s)
+        z = rng.standard_normal((len(self), 5))
+        rho_d, s_d, rho_n, s_n, bis_coef = self._ou_coefficients(dt_s)
         state.c50_drift = state.c50_drift * rho_d + s_d * z[:, 0]
-        state.noise = state.noise * rho_n + s_n * z[:, 1:]
+        bis_raw, bis_shown = SmoothedOU.step(state.bis_raw_noise, state.noise[:, 0], bis_coef,
+                                             z[:, 1], z[:, 2])
+        state.bis_raw_noise = bis_raw
+        state.noise = np.column_stack([bis_shown, state.noise[:, 1:] * rho_n + s_n * z[:, 3:]])
         return state
 
     def stimulus(self, t_s: float) -> np.ndarray:
