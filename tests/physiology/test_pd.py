@@ -49,6 +49,11 @@ def test_bouillon_shape():
 def test_greco_synergy_and_eleveld():
     base = dict(c50p=4.0, c50r=10.0, gamma=2.0, e0=100.0, emax=100.0)
     assert greco_bis(2.0, 5.0, beta=1.0, **base) < greco_bis(2.0, 5.0, beta=0.0, **base)
+    # what a least-squares fit may try: strong antagonism, steep surfaces, zero drug
+    with np.errstate(all="raise"):
+        wild = greco_bis(np.array([0.0, 3.0, 1e4]), np.array([0.0, 30.0, 0.0]), c50p=4.0,
+                         c50r=10.0, gamma=60.0, beta=-5.0, e0=100.0, emax=100.0)
+    np.testing.assert_allclose(wild, [100.0, 100.0, 0.0])  # U floored at 0; U^g -> fraction 1
     # Eleveld 2018: at Ce50 (3.08 ug/mL at 35 y) BIS is 93/2; Ce50 falls with age
     assert eleveld_bis(3.08, 35.0) == pytest.approx(46.5)
     assert eleveld_bis(3.0, 75.0) < eleveld_bis(3.0, 35.0)

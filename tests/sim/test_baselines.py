@@ -7,8 +7,9 @@ import torch
 from sklearn.base import clone
 from sklearn.metrics import r2_score
 
+from vdmadrl.physiology.pd import greco_bis
 from vdmadrl.signals import NEXT_STATE, STATE
-from vdmadrl.sim.baselines import PKPDPatientModel, greco_bis
+from vdmadrl.sim.baselines import PKPDPatientModel
 from vdmadrl.sim.features import FeatureSetMismatchError, make_pairs
 from vdmadrl.sim.io import load_model, save_model
 from vdmadrl.sim.registry import MODEL_NAMES, make_model, model_class

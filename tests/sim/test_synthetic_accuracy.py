@@ -14,9 +14,9 @@ from sklearn.metrics import r2_score
 from vdmadrl.data.cohort import CohortConfig
 from vdmadrl.data.prepare import PrepareConfig, prepare_dataset
 from vdmadrl.physiology.synth import synthesize
+from vdmadrl.signals import NEXT_STATE
 from vdmadrl.sim.features import make_pairs
 from vdmadrl.sim.forest import RandomForestPatientModel
-from vdmadrl.signals import NEXT_STATE
 
 
 @pytest.mark.parametrize("department", ["general", "thoracic"])

@@ -36,6 +36,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 import numpy as np
+from scipy.special import expit
 
 __all__ = [
     "BOUILLON_2004",
@@ -106,12 +107,17 @@ def greco_bis(
 
     U = Up + Ur + β·Up·Ur (Greco et al. Pharmacol Rev 1995;47:331; used for BIS by e.g.
     the Ionescu 2021 simulator), BIS = E0 - Emax·U^γ/(1 + U^γ). There are no defaults:
-    published parameter sets differ (``pkpd.md`` §4.8), pass the one you mean.
+    published parameter sets differ (``pkpd.md`` §4.8), pass the one you mean. Negative
+    concentrations count as 0, U is floored at 0 (a negative β cannot make it negative,
+    which matters while a fit explores β), and the fraction is computed as expit(γ·ln U), so
+    a large U^γ does not overflow.
     """
-    up = np.asarray(ce_p, dtype=np.float64) / c50p
-    ur = np.asarray(ce_r, dtype=np.float64) / c50r
-    ug = (up + ur + beta * up * ur) ** gamma
-    return e0 - emax * ug / (1.0 + ug)
+    up = np.maximum(np.asarray(ce_p, dtype=np.float64), 0.0) / c50p
+    ur = np.maximum(np.asarray(ce_r, dtype=np.float64), 0.0) / c50r
+    u = np.maximum(up + ur + beta * up * ur, 0.0)
+    with np.errstate(divide="ignore"):  # U = 0: ln U = -inf, the fraction is exactly 0
+        frac = expit(gamma * np.log(u))
+    return e0 - emax * frac
 
 
 def eleveld_bis(ce_p: np.ndarray, age: np.ndarray | float) -> np.ndarray:

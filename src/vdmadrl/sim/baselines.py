@@ -41,6 +41,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from vdmadrl.physiology.pd import greco_bis
 from vdmadrl.signals import NEXT_STATE, SYRINGE_CONC
 from vdmadrl.sim.base import PatientModel
 
@@ -432,19 +433,6 @@ _OUT = {n: NEXT_STATE.index(n) for n in ("bis", "ppf_cp", "ppf_ce", "rftn_cp", "
 DT_S = 30.0
 
 
-def greco_bis(ce_p: np.ndarray, ce_r: np.ndarray, e0: float, emax: float, c50p: float,
-              c50r: float, gamma: float, beta: float) -> np.ndarray:
-    """Greco response surface: U = Up + Ur + beta Up Ur, BIS = E0 - Emax U^g / (1 + U^g).
-
-    ``ce_p`` ug/mL, ``ce_r`` ng/mL, ``c50p``/``c50r`` in the same units.
-    """
-    up = np.maximum(ce_p, 0.0) / c50p
-    ur = np.maximum(ce_r, 0.0) / c50r
-    u = up + ur + beta * up * ur
-    ug = u**gamma
-    return e0 - emax * ug / (1.0 + ug)
-
-
 class PKPDPatientModel(PatientModel):
     """Nominal pump PK (CP, CE) plus a fitted Greco BIS surface; predicts BIS, CP, CE only.
 
@@ -456,9 +444,9 @@ class PKPDPatientModel(PatientModel):
     env and the comparison: the model is *stateful*) and are assumed equilibrated with the
     plasma (peripheral concentration = CP) for a single row given to :meth:`predict`.
 
-    PD: ``BIS(t+1) = greco_bis(CE_p(t+1), CE_r(t+1))`` with E0, Emax, C50p, C50r, gamma and beta
-    fitted by least squares on the training rows' recorded next CE and BIS
-    (at most ``max_train_rows`` rows).
+    PD: BIS(t+1) = :func:`vdmadrl.physiology.pd.greco_bis` (CE_p(t+1), CE_r(t+1)) with E0,
+    Emax, C50p, C50r, gamma and beta fitted by least squares on the training rows' recorded
+    next CE and BIS (at most ``max_train_rows`` rows).
     """
 
     name = "pkpd"
@@ -487,8 +475,9 @@ class PKPDPatientModel(PatientModel):
 
         def resid(p: np.ndarray) -> np.ndarray:
             e0 = np.exp(p[0])
-            return greco_bis(ce_p, ce_r, e0, e0 / (1.0 + np.exp(-p[1])),
-                             np.exp(p[2]), np.exp(p[3]), np.exp(p[4]), p[5]) - bis
+            return greco_bis(ce_p, ce_r, e0=e0, emax=e0 / (1.0 + np.exp(-p[1])),
+                             c50p=np.exp(p[2]), c50r=np.exp(p[3]), gamma=np.exp(p[4]),
+                             beta=p[5]) - bis
 
         sol = least_squares(resid, x0, method="trf", loss="soft_l1", f_scale=10.0)
         p = sol.x
