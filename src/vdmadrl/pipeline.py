@@ -473,6 +473,7 @@ def _write_report(out: Path, config, runner: StageRunner, depts: dict[str, dict[
         draft_reading,
         metrics_table,
         package_versions,
+        patient_model_table,
         table_iii,
     )
     from vdmadrl.eval.report import write_report as render
@@ -495,12 +496,17 @@ def _write_report(out: Path, config, runner: StageRunner, depts: dict[str, dict[
                                     f"{f.get('dropped', {})}. Every case's fate: "
                                     f"data/{dept}.report.md."))
         cmp = paths["compare"]
-        for key, title in (("r2", "R² per feature (one-step, test cases)"),
-                           ("rmse", "RMSE per feature, physical units (one-step)"),
-                           ("rmse_scaled", "RMSE on the authors' global min-max scale")):
+        for key, title, better in (
+                ("r2", "R² per feature (one-step, test cases)", "higher"),
+                ("rmse", "RMSE per feature, physical units (one-step)", "lower"),
+                ("rmse_scaled", "RMSE on the authors' global min-max scale", "lower")):
             t = pd.read_csv(cmp / f"table_{key}.csv", index_col=0)
-            tables.append(Table(f"sim_{key}_{dept}", f"Patient models, {dept}: {title}",
-                                t.round(4), caption="Paper Tables I/II on the synthetic cohort."))
+            tables.append(patient_model_table(
+                f"sim_{key}_{dept}", f"Patient models, {dept}: {title}", t, better=better,
+                digits=3 if key != "rmse_scaled" else 5,
+                caption="Paper Tables I/II on the synthetic cohort, per test case averaged over "
+                        "cases; (best) marks each feature's winner. PK/PD predicts BIS, CP and "
+                        "CE only (its total covers those)."))
         for fig, title in (("fig5_feature_importance", "Cumulative feature importance (Fig. 5)"),
                            ("fig6_one_step", "One-step predictions vs truth (Fig. 6)"),
                            ("fig7_open_loop", "Open-loop predictions vs truth (Fig. 7)")):
