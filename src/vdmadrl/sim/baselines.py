@@ -479,7 +479,13 @@ class PKPDPatientModel(PatientModel):
                              c50p=np.exp(p[2]), c50r=np.exp(p[3]), gamma=np.exp(p[4]),
                              beta=p[5]) - bis
 
-        sol = least_squares(resid, x0, method="trf", loss="soft_l1", f_scale=10.0)
+        # beta (the interaction) is bounded: unbounded, the search can wander to values
+        # whose products overflow; published BIS surfaces have beta 0.12-2.13 (pkpd.md §4.8:
+        # Ionescu 2008 patients 0.12-1.12, the Ionescu 2021 simulator 2.13)
+        lo = np.array([-np.inf] * 5 + [-1.0])
+        hi = np.array([np.inf] * 5 + [20.0])
+        sol = least_squares(resid, x0, method="trf", loss="soft_l1", f_scale=10.0,
+                            bounds=(lo, hi))
         p = sol.x
         e0 = float(np.exp(p[0]))
         self.pd_params_ = {"e0": e0, "emax": float(e0 / (1.0 + np.exp(-p[1]))),
