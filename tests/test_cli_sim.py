@@ -16,6 +16,10 @@ def test_cli_sim_fit_and_compare(tmp_path):
     assert res.exit_code == 0, res.output
     sim = load_simulator(tmp_path / "sim")
     assert sim.model.n_estimators == 5 and 0.0 in sim.levels.ml[0]
+    assert sim.concentrations == "nominal"
+    res = runner.invoke(app, ["sim", "fit", "--data", str(data), "--out", str(tmp_path / "sim2"),
+                              "--param", "rf.n_estimators=5", "--concentrations", "model"])
+    assert res.exit_code == 0 and load_simulator(tmp_path / "sim2").concentrations == "model"
     res = runner.invoke(app, ["sim", "compare", "--data", str(data), "--out", str(tmp_path / "cmp"),
                               "--models", "rf,pkpd", "--param", "rf.n_estimators=5"])
     assert res.exit_code == 0, res.output
@@ -29,3 +33,5 @@ def test_cli_sim_bad_param(tmp_path):
     assert res.exit_code == 2 and "MODEL.NAME=VALUE" in res.output
     res = CliRunner().invoke(app, ["sim", "fit", "--data", str(data), "--param", "gbr.n_estimators=5"])
     assert res.exit_code == 2 and "but the model is 'rf'" in res.output
+    res = CliRunner().invoke(app, ["sim", "fit", "--data", str(data), "--concentrations", "rf"])
+    assert res.exit_code == 2 and "concentrations must be one of" in res.output

@@ -177,6 +177,9 @@ def sim_fit(
     feature_set: Annotated[str, typer.Option(help="dose (per-step mL, the authors' code) | cumulative (the paper)")] = "dose",
     levels: Annotated[int, typer.Option(help="action levels per drug (including 0)")] = 5,
     seed: Annotated[int, typer.Option(help="random_state")] = 0,
+    concentrations: Annotated[str, typer.Option(
+        help="where the env's CP/CE come from: nominal (the pump's Schnider/Minto on the doses) | "
+             "model (the patient model, the paper's form)")] = "nominal",
 ) -> None:
     """Fit one patient model on the training split; save it with the state encoder and action levels."""
     from vdmadrl.data.dataset import load_dataset
@@ -187,7 +190,7 @@ def sim_fit(
     if unknown:
         raise ValueError(f"--param given for {unknown}, but the model is {model!r}")
     path = fit_model(load_dataset(data), model, out, params=params.get(model), feature_set=feature_set,
-                     n_levels=levels, seed=seed)
+                     n_levels=levels, seed=seed, concentrations=concentrations)
     typer.echo(f"simulator: {path}")
 
 

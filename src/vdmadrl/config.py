@@ -36,6 +36,10 @@ class ReproduceConfig:
         compare_models: the patient models of `sim compare` (paper Tables I/II).
         model_params: hyperparameters per model, e.g. ``{"rf": {"n_estimators": 100}}``.
         sim_model: the patient model the agents are trained in (the paper's: ``rf``).
+        sim_concentrations: ``"nominal"``: the training env's CP/CE come from the pump's PK
+            models on the doses and ``sim_model`` predicts the vital signs; ``"model"``:
+            ``sim_model`` predicts all nine signals, the paper's form
+            (:mod:`vdmadrl.sim.simulator`).
         n_levels: action levels per drug (including 0).
         mixers, modes, seeds: the training grid (7 x 2 x seeds runs per department).
         train: the training settings of every run (mixer, mode and seed filled in).
@@ -53,6 +57,7 @@ class ReproduceConfig:
     compare_models: tuple[str, ...] = SIM_MODELS
     model_params: dict[str, dict[str, Any]] = field(default_factory=dict)
     sim_model: str = "rf"
+    sim_concentrations: str = "nominal"
     n_levels: int = 5
     mixers: tuple[str, ...] = MIXERS
     modes: tuple[str, ...] = ("online", "offline")
@@ -63,6 +68,9 @@ class ReproduceConfig:
     jobs: int | None = None
 
     def __post_init__(self) -> None:
+        if self.sim_concentrations not in ("nominal", "model"):
+            raise ValueError("sim_concentrations must be 'nominal' or 'model', "
+                             f"got {self.sim_concentrations!r}")
         if self.executor not in ("process", "ray"):
             raise ValueError(f"executor must be 'process' or 'ray', got {self.executor!r}")
         bad = sorted(set(self.mixers) - set(MIXERS))

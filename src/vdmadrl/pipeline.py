@@ -183,7 +183,7 @@ def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str 
     from vdmadrl.eval.metrics import case_metrics
     from vdmadrl.eval.policies import ClinicianAdapter, GreedyAgentPolicy, PIDConfig, PIDPolicy
     from vdmadrl.eval.rollout import EvalEnv, evaluate_policies
-    from vdmadrl.sim.env import CaseTable, ModelDynamics, TruePatientDynamics
+    from vdmadrl.sim.env import CaseTable, TruePatientDynamics
     from vdmadrl.sim.simulator import load_simulator
 
     torch.set_num_threads(1)  # tiny per-step batches: threads only add contention
@@ -194,7 +194,7 @@ def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str 
     test_ids = np.unique(test["caseid"].to_numpy())
     sim = load_simulator(sim_dir)
     cases = CaseTable.from_dataset(df, split="test")
-    envs = [EvalEnv("learned", ModelDynamics(sim.model), cases, sim.encoder, sim.levels)]
+    envs = [EvalEnv("learned", sim.dynamics(), cases, sim.encoder, sim.levels)]
     policies = [GreedyAgentPolicy.from_run(d) for d in run_dirs]
     policies.append(PIDPolicy(PIDConfig(rftn_ml_per_ppf_ml=PIDPolicy.ratio_from_dataset(
         df[df["split"] == "train"]))))
@@ -391,12 +391,13 @@ def reproduce(config, out: str | Path, *, source: str | Path | None = None, forc
 
         sim_dir = out / "sim" / dept / config.sim_model
         sim_cfg = {"model": config.sim_model, "params": config.model_params.get(config.sim_model, {}),
-                   "n_levels": config.n_levels, "seed": config.seed}
+                   "n_levels": config.n_levels, "seed": config.seed,
+                   "concentrations": config.sim_concentrations}
 
         def run_fit(p=data_path, o=sim_dir):
             fit_model(load_dataset(p), config.sim_model, o,
                       params=config.model_params.get(config.sim_model), n_levels=config.n_levels,
-                      seed=config.seed)
+                      seed=config.seed, concentrations=config.sim_concentrations)
             return {}
 
         runner.run(Stage(f"simulator-{dept}", run_fit, sim_cfg, [sim_dir], after=[f"prepare-{dept}"]))

@@ -111,3 +111,22 @@ def test_fit_model_writes_a_simulator(toy_df, tmp_path):
     assert set(obs) == {"propofol", "remifentanil"}
     with pytest.raises(FileNotFoundError, match="sim fit"):
         load_simulator(tmp_path / "none")
+
+
+def test_simulator_says_where_the_concentrations_come_from(toy_df, tmp_path):
+    import json
+
+    d = fit_model(toy_df, "rf", tmp_path / "nominal", params={"n_estimators": 3})
+    sim = load_simulator(d)
+    assert sim.concentrations == "nominal" and sim.info["pump_models"] == ["schnider", "minto"]
+    assert sim.dynamics().pump is not None
+    d2 = fit_model(toy_df, "rf", tmp_path / "model", params={"n_estimators": 3},
+                   concentrations="model")
+    assert load_simulator(d2).dynamics().pump is None
+    meta = json.loads((d2 / "simulator.json").read_text())
+    del meta["concentrations"]  # a simulator written before the option existed
+    (d2 / "simulator.json").write_text(json.dumps(meta))
+    assert load_simulator(d2).concentrations == "model"
+    with pytest.raises(ValueError, match="concentrations must be one of"):
+        fit_model(toy_df, "rf", tmp_path / "bad", params={"n_estimators": 3},
+                  concentrations="learned")

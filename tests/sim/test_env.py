@@ -141,6 +141,43 @@ def test_model_dynamics_holds_unpredicted_signals(small_rf, parts):
     np.testing.assert_array_equal(info["state_raw"][0, 5:13], cases.initial_state[0, 5:13])
 
 
+def test_model_dynamics_with_the_pump_shows_the_nominal_pk_concentrations(small_rf, parts):
+    from vdmadrl.physiology.pk import Covariates, PKSystem, pk_params
+    from vdmadrl.sim.baselines import NominalPump
+
+    cases, enc, lv = parts
+    rows = [2, 5, 7]
+    env = BatchedAnesthesiaEnv(ModelDynamics(small_rf, pump=NominalPump()), cases, enc, lv,
+                               batch_size=3)
+    env.reset(cases.caseid[rows])
+    init = cases.initial_state[rows]
+    cov = Covariates(age=init[:, 0], sex=init[:, 1], weight=init[:, 2], height=init[:, 3])
+    ref = {}
+    for drug, model, k in (("propofol", "schnider", 9), ("remifentanil", "minto", 11)):
+        sysm = PKSystem(pk_params(model, cov, drug=drug))
+        x = sysm.zeros()  # equilibrated start: peripheral concentrations = CP
+        x[:, 0], x[:, 1], x[:, 2], x[:, 3] = (init[:, k] * sysm.params.v1, init[:, k] * sysm.params.v2,
+                                              init[:, k] * sysm.params.v3, init[:, k + 1])
+        ref[drug] = (sysm, x)
+    rng = np.random.default_rng(3)
+    prev = init
+    for _ in range(40):  # a dose history the model never chose: the display must follow it
+        a = rng.integers(0, lv.n_levels, (3, 2))
+        _, _, _, _, info = env.step(a)
+        doses = lv.doses(a)
+        raw = info["state_raw"]
+        # the vital signs still come from the forest, fed the pump's concentrations
+        bis = np.clip(small_rf.predict(make_inputs(prev, doses))[:, 0], 0, 100)
+        np.testing.assert_allclose(raw[:, BIS], bis)
+        prev = raw
+        for j, (drug, k) in enumerate((("propofol", 9), ("remifentanil", 11))):
+            sysm, x = ref[drug]
+            x = sysm.step(x, doses[:, j] * 20.0 / 30.0, 30.0)  # mL of 20 mg/mL (ug/mL) over 30 s
+            ref[drug] = (sysm, x)
+            np.testing.assert_allclose(raw[:, k], sysm.cp(x), rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(raw[:, k + 1], sysm.ce(x), rtol=1e-9, atol=1e-12)
+
+
 def _pz_env(parts, small_rf):
     cases, enc, lv = parts
     return AnesthesiaEnv(ModelDynamics(small_rf), cases, enc, lv)

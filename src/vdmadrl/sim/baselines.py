@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -49,7 +50,9 @@ __all__ = [
     "GBRPatientModel",
     "GRUPatientModel",
     "GRUTransformerPatientModel",
+    "NominalPump",
     "PKPDPatientModel",
+    "PumpState",
     "SVRPatientModel",
     "TransformerPatientModel",
     "XGBPatientModel",
@@ -426,19 +429,85 @@ class GRUTransformerPatientModel(_SequencePatientModel):
 # PK/PD
 # ---------------------------------------------------------------------------------------------
 
-_COL = {n: i for i, n in enumerate(("age", "sex", "weight", "height"))}
 _I_PCP, _I_PCE, _I_RCP, _I_RCE = 9, 10, 11, 12  # positions in X (the STATE order)
 _I_PDOSE, _I_RDOSE = 15, 16
 _OUT = {n: NEXT_STATE.index(n) for n in ("bis", "ppf_cp", "ppf_ce", "rftn_cp", "rftn_ce")}
 DT_S = 30.0
+PUMP_SIGNALS: tuple[str, ...] = ("ppf_cp", "ppf_ce", "rftn_cp", "rftn_ce")
+"""The four signals :class:`NominalPump` computes, in this order."""
+
+
+@dataclass(eq=False)
+class PumpState:
+    """The nominal PK systems of ``B`` patients and their compartment states."""
+
+    systems: tuple[Any, Any]
+    x: tuple[np.ndarray, np.ndarray]
+
+
+class NominalPump:
+    """What the TCI pump displays: CP and CE of nominal PK models on each patient's covariates.
+
+    VitalDB's ``PPF20_CP/CE`` and ``RFTN20_CP/CE`` are the Orchestra's model predictions, not
+    measurements (``shared/reference/pkpd.md`` §4.12), so given the doses they follow exactly
+    from the covariates: :func:`vdmadrl.physiology.pk.pk_params` of ``ppf_model`` /
+    ``rftn_model``, advanced 30 s with exact zero-order hold at the step's doses (mL -> mg or
+    ug through the 20 mg/mL and 20 ug/mL syringes). The synthetic cohort's pumps display
+    Schnider / Minto, the defaults; real VitalDB cases mix Schnider and modified Marsh for
+    propofol.
+
+    :meth:`start` places the patients at CP/CE with the peripheral compartments equilibrated
+    with the plasma (the only assumption: the state holds no peripheral amounts); :meth:`step`
+    takes the current CP/CE (which override the central amount and the effect site, so a
+    caller may feed back other values) and the doses, and returns the next CP/CE.
+    """
+
+    def __init__(self, ppf_model: str = "schnider", rftn_model: str = "minto") -> None:
+        self.ppf_model = ppf_model
+        self.rftn_model = rftn_model
+
+    def start(self, covariates: np.ndarray, conc: np.ndarray) -> PumpState:
+        """``covariates`` (B, 4): age, sex, weight, height; ``conc`` (B, 4): :data:`PUMP_SIGNALS`."""
+        from vdmadrl.physiology.pk import Covariates, PKSystem, pk_params
+
+        cov = np.asarray(covariates, dtype=np.float64)
+        c = Covariates(age=cov[:, 0], sex=np.round(cov[:, 1]), weight=cov[:, 2],
+                       height=cov[:, 3])
+        systems = (PKSystem(pk_params(self.ppf_model, c, drug="propofol")),
+                   PKSystem(pk_params(self.rftn_model, c, drug="remifentanil")))
+        conc = np.asarray(conc, dtype=np.float64)
+        xs = []
+        for sysm, cp, ce in ((systems[0], conc[:, 0], conc[:, 1]),
+                             (systems[1], conc[:, 2], conc[:, 3])):
+            p = sysm.params
+            x = sysm.zeros()
+            x[:, 0], x[:, 1], x[:, 2], x[:, 3] = cp * p.v1, cp * p.v2, cp * p.v3, ce
+            xs.append(x)
+        return PumpState(systems, (xs[0], xs[1]))
+
+    def step(self, state: PumpState, conc: np.ndarray, doses_ml: np.ndarray) -> np.ndarray:
+        """Advance ``state`` in place by 30 s; returns the next :data:`PUMP_SIGNALS` (B, 4)."""
+        conc = np.asarray(conc, dtype=np.float64)
+        doses_ml = np.asarray(doses_ml, dtype=np.float64)
+        out = np.empty((len(conc), 4))
+        new = []
+        for k, (sysm, x, mg_per_ml) in enumerate(zip(
+                state.systems, state.x, (SYRINGE_CONC["ppf"], SYRINGE_CONC["rftn"]),
+                strict=True)):
+            x = x.copy()
+            x[:, 0], x[:, 3] = conc[:, 2 * k] * sysm.params.v1, conc[:, 2 * k + 1]
+            x = np.maximum(sysm.step(x, doses_ml[:, k] * mg_per_ml / DT_S, DT_S), 0.0)
+            out[:, 2 * k], out[:, 2 * k + 1] = sysm.cp(x), sysm.ce(x)
+            new.append(x)
+        state.x = (new[0], new[1])
+        return out
 
 
 class PKPDPatientModel(PatientModel):
     """Nominal pump PK (CP, CE) plus a fitted Greco BIS surface; predicts BIS, CP, CE only.
 
-    PK: :func:`vdmadrl.physiology.pk.pk_params` of ``ppf_model``/``rftn_model`` on each row's
-    covariates, advanced 30 s with exact zero-order hold at the step's doses (mL -> mg or ug
-    through the 20 mg/mL and 20 ug/mL syringes). The central amount and the effect site come
+    PK: :class:`NominalPump` of ``ppf_model``/``rftn_model`` on each row's covariates. The
+    central amount and the effect site come
     from the row's CP and CE; the peripheral compartments, which ``X`` does not contain, come
     from the model's own simulation when stepping along a case (:meth:`advance`, used by the
     env and the comparison: the model is *stateful*) and are assumed equilibrated with the
@@ -479,11 +548,11 @@ class PKPDPatientModel(PatientModel):
                              c50p=np.exp(p[2]), c50r=np.exp(p[3]), gamma=np.exp(p[4]),
                              beta=p[5]) - bis
 
-        # beta (the interaction) is bounded: unbounded, the search can wander to values
-        # whose products overflow; published BIS surfaces have beta 0.12-2.13 (pkpd.md §4.8:
-        # Ionescu 2008 patients 0.12-1.12, the Ionescu 2021 simulator 2.13)
-        lo = np.array([-np.inf] * 5 + [-1.0])
-        hi = np.array([np.inf] * 5 + [20.0])
+        # bounded far outside the published ranges (pkpd.md §4.7-4.8: E0 85-100, C50p
+        # 3.4-6.0 ug/mL, C50r 8.8-25 ng/mL, gamma 1.1-3.4, beta 0.12-2.13): unbounded, the
+        # search on small synthetic sets wandered to values whose products overflow
+        lo = np.array([np.log(40.0), -np.inf, np.log(0.1), np.log(0.1), np.log(0.2), -1.0])
+        hi = np.array([np.log(120.0), np.inf, np.log(50.0), np.log(1000.0), np.log(20.0), 20.0])
         sol = least_squares(resid, x0, method="trf", loss="soft_l1", f_scale=10.0,
                             bounds=(lo, hi))
         p = sol.x
@@ -493,60 +562,30 @@ class PKPDPatientModel(PatientModel):
                            "gamma": float(np.exp(p[4])), "beta": float(p[5])}
         log.info("PK/PD: fitted BIS surface %s", self.pd_params_)
 
-    def _systems(self, X: np.ndarray) -> tuple[Any, Any]:
-        from vdmadrl.physiology.pk import Covariates, PKSystem, pk_params
+    def _pump_start(self, X: np.ndarray) -> PumpState:
+        pump = NominalPump(self.ppf_model, self.rftn_model)
+        return pump.start(X[:, :4], X[:, [_I_PCP, _I_PCE, _I_RCP, _I_RCE]])
 
-        cov = Covariates(age=X[:, _COL["age"]], weight=X[:, _COL["weight"]],
-                         height=X[:, _COL["height"]], sex=np.round(X[:, _COL["sex"]]))
-        return (PKSystem(pk_params(self.ppf_model, cov, drug="propofol")),
-                PKSystem(pk_params(self.rftn_model, cov, drug="remifentanil")))
-
-    @staticmethod
-    def _equilibrium_state(sysm: Any, cp: np.ndarray, ce: np.ndarray) -> np.ndarray:
-        p = sysm.params
-        x = sysm.zeros()
-        x[:, 0], x[:, 1], x[:, 2], x[:, 3] = cp * p.v1, cp * p.v2, cp * p.v3, ce
-        return x
-
-    def _step(self, systems: tuple[Any, Any], states: tuple[np.ndarray, np.ndarray],
-              X: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
-        X = X.astype(np.float64)
-        sp, sr = systems
-        xp, xr = states[0].copy(), states[1].copy()
-        # the row's CP and CE override the central amount and the effect site
-        xp[:, 0], xp[:, 3] = X[:, _I_PCP] * sp.params.v1, X[:, _I_PCE]
-        xr[:, 0], xr[:, 3] = X[:, _I_RCP] * sr.params.v1, X[:, _I_RCE]
-        up = X[:, _I_PDOSE] * SYRINGE_CONC["ppf"] / DT_S  # mg/s
-        ur = X[:, _I_RDOSE] * SYRINGE_CONC["rftn"] / DT_S  # ug/s
-        xp = np.maximum(sp.step(xp, up, DT_S), 0.0)
-        xr = np.maximum(sr.step(xr, ur, DT_S), 0.0)
+    def _step(self, state: PumpState, X: np.ndarray) -> np.ndarray:
+        conc = NominalPump(self.ppf_model, self.rftn_model).step(
+            state, X[:, [_I_PCP, _I_PCE, _I_RCP, _I_RCE]], X[:, [_I_PDOSE, _I_RDOSE]])
         y = np.full((len(X), len(NEXT_STATE)), np.nan)
-        y[:, _OUT["ppf_cp"]], y[:, _OUT["ppf_ce"]] = sp.cp(xp), sp.ce(xp)
-        y[:, _OUT["rftn_cp"]], y[:, _OUT["rftn_ce"]] = sr.cp(xr), sr.ce(xr)
-        y[:, _OUT["bis"]] = greco_bis(y[:, _OUT["ppf_ce"]], y[:, _OUT["rftn_ce"]],
-                                      **self.pd_params_)
-        return y, (xp, xr)
+        for k, name in enumerate(PUMP_SIGNALS):
+            y[:, _OUT[name]] = conc[:, k]
+        y[:, _OUT["bis"]] = greco_bis(conc[:, 1], conc[:, 3], **self.pd_params_)
+        return y
 
     def _predict(self, X: np.ndarray) -> np.ndarray:
         X = self._rows(X).astype(np.float64)
-        systems = self._systems(X)
-        states = (self._equilibrium_state(systems[0], X[:, _I_PCP], X[:, _I_PCE]),
-                  self._equilibrium_state(systems[1], X[:, _I_RCP], X[:, _I_RCE]))
-        return self._step(systems, states, X)[0]
+        return self._step(self._pump_start(X), X)
 
     def begin(self, batch_size: int) -> Any:
         return None
 
     def advance(self, carry: Any, X: np.ndarray) -> tuple[np.ndarray, Any]:
         X = self._check_X(X, self.feature_set_).astype(np.float64)
-        if carry is None:
-            systems = self._systems(X)
-            states = (self._equilibrium_state(systems[0], X[:, _I_PCP], X[:, _I_PCE]),
-                      self._equilibrium_state(systems[1], X[:, _I_RCP], X[:, _I_RCE]))
-        else:
-            systems, states = carry
-        y, states = self._step(systems, states, X)
-        return y, (systems, states)
+        state = self._pump_start(X) if carry is None else carry
+        return self._step(state, X), state
 
     def _save_payload(self, directory: Path) -> dict[str, Any]:
         return {"pd_params": self.pd_params_}

@@ -92,6 +92,8 @@ def fit_model(
     level_method: str = "quantile",
     encoder: str = "minmax",
     seed: int = 0,
+    concentrations: str = "nominal",
+    pump_models: tuple[str, str] = ("schnider", "minto"),
 ) -> Path:
     """Fit patient model ``name`` on the training split and save it as a simulator directory.
 
@@ -106,8 +108,14 @@ def fit_model(
         n_levels, level_method: the action levels (:func:`~vdmadrl.sim.features.fit_action_levels`).
         encoder: ``"minmax"`` or ``"standard"``.
         seed: the model's ``random_state``.
+        concentrations: ``"nominal"``: the env's CP/CE come from the pump's PK models
+            ``pump_models`` (propofol, remifentanil) on the doses; ``"model"``: from the
+            patient model, the paper's form (:mod:`vdmadrl.sim.simulator`).
     """
-    from vdmadrl.sim.simulator import Simulator, save_simulator
+    from vdmadrl.sim.simulator import CONCENTRATIONS, Simulator, save_simulator
+
+    if concentrations not in CONCENTRATIONS:
+        raise ValueError(f"concentrations must be one of {CONCENTRATIONS}, got {concentrations!r}")
 
     params = dict(params or {})
     params.setdefault("random_state", seed)
@@ -118,7 +126,9 @@ def fit_model(
     fit_s = time.perf_counter() - t0
     info = {"dataset": {"n_train_pairs": len(pairs), "n_train_cases": len(np.unique(pairs.caseid)),
                         "departments": sorted(map(str, df["department"].unique()))},
-            "fit_s": fit_s, "seed": seed}
+            "fit_s": fit_s, "seed": seed, "concentrations": concentrations}
+    if concentrations == "nominal":
+        info["pump_models"] = list(pump_models)
     sim = Simulator(model=model, encoder=fit_state_encoder(df, encoder),
                     levels=fit_action_levels(df, n_levels, method=level_method), info=info)
     log.info("fitted %s on %d pairs in %.0f s", name, len(pairs), fit_s)

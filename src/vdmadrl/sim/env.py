@@ -39,6 +39,7 @@ from pettingzoo import ParallelEnv
 
 from vdmadrl.signals import NEXT_STATE, SIGNALS, STATE
 from vdmadrl.sim.base import PatientModel
+from vdmadrl.sim.baselines import PUMP_SIGNALS, NominalPump
 from vdmadrl.sim.features import (
     AGENTS,
     NEXT_STATE_IN_STATE,
@@ -65,6 +66,9 @@ log = logging.getLogger(__name__)
 _LO = np.array([SIGNALS[n].lo for n in NEXT_STATE])
 _HI = np.array([SIGNALS[n].hi for n in NEXT_STATE])
 _BIS = STATE_INDEX["bis"]
+_PUMP_IN_STATE = [STATE_INDEX[n] for n in PUMP_SIGNALS]
+_PUMP_IN_NEXT = [NEXT_STATE.index(n) for n in PUMP_SIGNALS]
+_COV_IN_STATE = [STATE_INDEX[n] for n in ("age", "sex", "weight", "height")]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -160,10 +164,17 @@ class ModelDynamics:
     (pass ``feature_set`` to insist on one: a model fitted on another raises). Signals the
     model does not predict (NaN, e.g. MBP for PK/PD) keep their current values. Predictions
     are clipped to the valid ranges of :mod:`vdmadrl.signals` when ``clip`` is true.
+
+    With a ``pump`` (:class:`~vdmadrl.sim.baselines.NominalPump`) the four displayed
+    concentrations (CP, CE of each drug) come from the pump's PK models on the doses, not from
+    the learned model: they are deterministic functions of the dose history in the data too,
+    and a one-step model fed its own predictions lets them drift (the 50-tree forest of the
+    quick preset takes propofol CE to 0 within 20 min of a constant infusion). The model still
+    predicts BIS, MAP, HR, BT and RR from the state, pump values included.
     """
 
     def __init__(self, model: PatientModel, *, feature_set: FeatureSet | str | None = None,
-                 clip: bool = True) -> None:
+                 clip: bool = True, pump: NominalPump | None = None) -> None:
         fs = getattr(model, "feature_set_", None)
         if fs is None:
             raise ValueError(f"{type(model).__name__} is not fitted")
@@ -172,11 +183,14 @@ class ModelDynamics:
         self.model = model
         self.feature_set = fs
         self.clip = clip
+        self.pump = pump
         self._carry: Any = None
+        self._pump_state: Any = None
 
     def reset(self, case_ids: np.ndarray, initial_state: np.ndarray, t0_s: np.ndarray,
               rng: np.random.Generator) -> np.ndarray:
         self._carry = self.model.begin(len(case_ids))
+        self._pump_state = None
         return initial_state
 
     def step(self, state_raw: np.ndarray, doses_ml: np.ndarray) -> np.ndarray:
@@ -184,6 +198,11 @@ class ModelDynamics:
         y, self._carry = self.model.advance(self._carry, x)
         cur = state_raw[:, NEXT_STATE_IN_STATE]
         y = np.where(np.isnan(y), cur, y)
+        if self.pump is not None:
+            conc = state_raw[:, _PUMP_IN_STATE]
+            if self._pump_state is None:
+                self._pump_state = self.pump.start(state_raw[:, _COV_IN_STATE], conc)
+            y[:, _PUMP_IN_NEXT] = self.pump.step(self._pump_state, conc, doses_ml)
         if self.clip:
             np.clip(y, _LO, _HI, out=y)
         return y

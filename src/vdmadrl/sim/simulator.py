@@ -3,13 +3,20 @@
 ``vdmadrl sim fit`` writes, and ``vdmadrl train --sim DIR`` reads, a directory::
 
     simulator.json   {"format": "vdmadrl.simulator", "version": 1, "model": "rf",
-                      "feature_set": {...}, "dataset": {...provenance}}
+                      "feature_set": {...}, "concentrations": "nominal",
+                      "pump_models": ["schnider", "minto"], "dataset": {...provenance}}
     model/           the patient model (vdmadrl.sim.io.save_model)
     encoder.json     the StateEncoder fitted on the training split
     levels.json      the ActionLevels fitted on the training split
 
 so the agents trained on this simulator see states encoded, and doses discretized, exactly as
 the offline transitions built from the same files (:mod:`vdmadrl.sim.features`).
+
+``concentrations`` says where the env's displayed CP/CE come from: ``"nominal"`` (the
+default of ``vdmadrl sim fit``): the pump's PK models on the doses
+(:class:`~vdmadrl.sim.baselines.NominalPump`), the model predicting the vital signs;
+``"model"``: the patient model predicts all nine signals, the paper's literal form. A file
+without the key (written before it existed) means ``"model"``.
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ __all__ = ["Simulator", "load_simulator", "save_simulator"]
 
 FORMAT = "vdmadrl.simulator"
 VERSION = 1
+CONCENTRATIONS = ("nominal", "model")
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,22 +49,42 @@ class Simulator:
     levels: ActionLevels
     info: dict[str, Any] = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        if self.concentrations not in CONCENTRATIONS:
+            raise ValueError(f"concentrations must be one of {CONCENTRATIONS}, "
+                             f"got {self.concentrations!r}")
+
+    @property
+    def concentrations(self) -> str:
+        """``"nominal"`` or ``"model"`` (module docstring)."""
+        return str(self.info.get("concentrations", "model"))
+
+    def dynamics(self) -> Any:
+        """The env's :class:`~vdmadrl.sim.env.ModelDynamics` (with the pump when nominal)."""
+        from vdmadrl.sim.baselines import NominalPump
+        from vdmadrl.sim.env import ModelDynamics
+
+        pump = None
+        if self.concentrations == "nominal":
+            pump = NominalPump(*self.info.get("pump_models", ("schnider", "minto")))
+        return ModelDynamics(self.model, pump=pump)
+
     def batched_env(self, data: pd.DataFrame, batch_size: int, *, split: str | None = None,
                     reward_fn: RewardFn = gaussian_bis_reward) -> Any:
         """A :class:`~vdmadrl.sim.env.BatchedAnesthesiaEnv` on this model over the cases of
         ``data`` (optionally one split)."""
-        from vdmadrl.sim.env import BatchedAnesthesiaEnv, CaseTable, ModelDynamics
+        from vdmadrl.sim.env import BatchedAnesthesiaEnv, CaseTable
 
-        return BatchedAnesthesiaEnv(ModelDynamics(self.model), CaseTable.from_dataset(data, split=split),
+        return BatchedAnesthesiaEnv(self.dynamics(), CaseTable.from_dataset(data, split=split),
                                     self.encoder, self.levels, batch_size=batch_size,
                                     reward_fn=reward_fn)
 
     def parallel_env(self, data: pd.DataFrame, *, split: str | None = None,
                      reward_fn: RewardFn = gaussian_bis_reward) -> Any:
         """The one-patient PettingZoo :class:`~vdmadrl.sim.env.AnesthesiaEnv`."""
-        from vdmadrl.sim.env import AnesthesiaEnv, CaseTable, ModelDynamics
+        from vdmadrl.sim.env import AnesthesiaEnv, CaseTable
 
-        return AnesthesiaEnv(ModelDynamics(self.model), CaseTable.from_dataset(data, split=split),
+        return AnesthesiaEnv(self.dynamics(), CaseTable.from_dataset(data, split=split),
                              self.encoder, self.levels, reward_fn=reward_fn)
 
 
