@@ -507,11 +507,11 @@ class PKPDPatientModel(PatientModel):
     """Nominal pump PK (CP, CE) plus a fitted Greco BIS surface; predicts BIS, CP, CE only.
 
     PK: :class:`NominalPump` of ``ppf_model``/``rftn_model`` on each row's covariates. The
-    central amount and the effect site come
-    from the row's CP and CE; the peripheral compartments, which ``X`` does not contain, come
-    from the model's own simulation when stepping along a case (:meth:`advance`, used by the
-    env and the comparison: the model is *stateful*) and are assumed equilibrated with the
-    plasma (peripheral concentration = CP) for a single row given to :meth:`predict`.
+    central amount and the effect site come from the row's CP and CE; the peripheral
+    compartments, which ``X`` does not contain, come from the model's own simulation when
+    stepping along a case (:meth:`advance`, used by the env and the comparison: the model is
+    *stateful*) and are assumed equilibrated with the plasma (peripheral concentration = CP)
+    for a single row given to :meth:`predict`.
 
     PD: BIS(t+1) = :func:`vdmadrl.physiology.pd.greco_bis` (CE_p(t+1), CE_r(t+1)) with E0,
     Emax, C50p, C50r, gamma and beta fitted by least squares on the training rows' recorded
@@ -562,13 +562,15 @@ class PKPDPatientModel(PatientModel):
                            "gamma": float(np.exp(p[4])), "beta": float(p[5])}
         log.info("PK/PD: fitted BIS surface %s", self.pd_params_)
 
+    def _pump(self) -> NominalPump:
+        return NominalPump(self.ppf_model, self.rftn_model)
+
     def _pump_start(self, X: np.ndarray) -> PumpState:
-        pump = NominalPump(self.ppf_model, self.rftn_model)
-        return pump.start(X[:, :4], X[:, [_I_PCP, _I_PCE, _I_RCP, _I_RCE]])
+        return self._pump().start(X[:, :4], X[:, [_I_PCP, _I_PCE, _I_RCP, _I_RCE]])
 
     def _step(self, state: PumpState, X: np.ndarray) -> np.ndarray:
-        conc = NominalPump(self.ppf_model, self.rftn_model).step(
-            state, X[:, [_I_PCP, _I_PCE, _I_RCP, _I_RCE]], X[:, [_I_PDOSE, _I_RDOSE]])
+        conc = self._pump().step(state, X[:, [_I_PCP, _I_PCE, _I_RCP, _I_RCE]],
+                                 X[:, [_I_PDOSE, _I_RDOSE]])
         y = np.full((len(X), len(NEXT_STATE)), np.nan)
         for k, name in enumerate(PUMP_SIGNALS):
             y[:, _OUT[name]] = conc[:, k]
