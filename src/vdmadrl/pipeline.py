@@ -478,6 +478,7 @@ def _write_report(out: Path, config, runner: StageRunner, depts: dict[str, dict[
         table_iii,
     )
     from vdmadrl.eval.report import write_report as render
+    from vdmadrl.sim.compare import column_winners
 
     frames = [pd.read_parquet(e["rollouts"]) for e in evals.values()]
     cms = [pd.read_csv(e["case_metrics"], keep_default_na=False, na_values=[""]) for e in evals.values()]
@@ -497,17 +498,18 @@ def _write_report(out: Path, config, runner: StageRunner, depts: dict[str, dict[
                                     f"{f.get('dropped', {})}. Every case's fate: "
                                     f"data/{dept}.report.md."))
         cmp = paths["compare"]
-        for key, title, better in (
-                ("r2", "R² per feature (one-step, test cases)", "higher"),
-                ("rmse", "RMSE per feature, physical units (one-step)", "lower"),
-                ("rmse_scaled", "RMSE on the authors' global min-max scale", "lower")):
+        for key, title, best in (
+                ("r2", "R² per feature (one-step, test cases)", "max"),
+                ("rmse", "RMSE per feature, physical units (one-step)", "min"),
+                ("rmse_scaled", "RMSE on the authors' global min-max scale", "min")):
             t = pd.read_csv(cmp / f"table_{key}.csv", index_col=0)
             tables.append(patient_model_table(
-                f"sim_{key}_{dept}", f"Patient models, {dept}: {title}", t, better=better,
+                f"sim_{key}_{dept}", f"Patient models, {dept}: {title}", t,
+                column_winners(t, best),
                 digits=3 if key != "rmse_scaled" else 5,
                 caption="Paper Tables I/II on the synthetic cohort, per test case averaged over "
                         "cases; (best) marks each feature's winner. PK/PD predicts BIS, CP and "
-                        "CE only (its total covers those)."))
+                        "CE only (its total covers those and does not compete)."))
         for fig, title in (("fig5_feature_importance", "Cumulative feature importance (Fig. 5)"),
                            ("fig6_one_step", "One-step predictions vs truth (Fig. 6)"),
                            ("fig7_open_loop", "Open-loop predictions vs truth (Fig. 7)")):

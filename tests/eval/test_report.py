@@ -182,15 +182,11 @@ def test_draft_reading_states_numbers(eval_metrics):
     assert f"{best}: CR {g[g['method'] == best]['cr'].mean():.1f}" in text
 
 
-def test_patient_model_table_marks_each_features_winner(tmp_path):
+def test_patient_model_table_marks_the_given_winners(tmp_path):
     t = pd.DataFrame({"bis": [0.91, 0.88, 0.29], "mbp": [0.93, 0.94, np.nan]},
                      index=pd.Index(["rf", "gbr", "pkpd"], name="model"))
-    r2 = R.patient_model_table("sim_r2_x", "R²", t, better="higher", digits=3)
-    assert r2.mark(0, 0) == "best" and r2.mark(1, 1) == "best"
-    assert [r2.mark(i, j) for i in range(3) for j in range(2)].count("best") == 2
-    assert r2.data.loc["pkpd", "mbp"] == "—" and r2.data.loc["rf", "bis"] == "0.910"
-    rmse = R.patient_model_table("sim_rmse_x", "RMSE", t, better="lower")
-    assert rmse.mark(2, 0) == "best" and rmse.mark(0, 1) == "best"
-    assert "**0.9300** (best)" in R.render_markdown(R.Report("t", "", [rmse], []), tmp_path)
-    with pytest.raises(ValueError, match="better"):
-        R.patient_model_table("x", "x", t, better="max")
+    tab = R.patient_model_table("sim_r2_x", "R²", t, {"bis": "rf", "mbp": "gbr"}, digits=3)
+    assert tab.mark(0, 0) == "best" and tab.mark(1, 1) == "best"
+    assert [tab.mark(i, j) for i in range(3) for j in range(2)].count("best") == 2
+    assert tab.data.loc["pkpd", "mbp"] == "—" and tab.data.loc["rf", "bis"] == "0.910"
+    assert "**0.940** (best)" in R.render_markdown(R.Report("t", "", [tab], []), tmp_path)

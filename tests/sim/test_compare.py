@@ -8,7 +8,13 @@ import pytest
 import torch
 
 from vdmadrl.signals import NEXT_STATE
-from vdmadrl.sim.compare import compare_models, fit_model, open_loop, per_case_metrics
+from vdmadrl.sim.compare import (
+    column_winners,
+    compare_models,
+    fit_model,
+    open_loop,
+    per_case_metrics,
+)
 from vdmadrl.sim.registry import MODEL_NAMES
 from vdmadrl.sim.simulator import load_simulator
 
@@ -130,3 +136,13 @@ def test_simulator_says_where_the_concentrations_come_from(toy_df, tmp_path):
     with pytest.raises(ValueError, match="concentrations must be one of"):
         fit_model(toy_df, "rf", tmp_path / "bad", params={"n_estimators": 3},
                   concentrations="learned")
+
+
+def test_column_winners_leave_partial_totals_out():
+    t = pd.DataFrame({"bis": [3.5, 3.4, 10.2], "mbp": [2.7, 2.8, np.nan],
+                      "total": [0.0063, 0.0062, 0.0001]}, index=["rf", "gbr", "pkpd"])
+    assert column_winners(t, "min") == {"bis": "gbr", "mbp": "rf", "total": "gbr"}
+    assert column_winners(t, "max") == {"bis": "pkpd", "mbp": "gbr", "total": "rf"}
+    assert column_winners(t[["mbp"]].iloc[[0, 2]], "min") == {}  # one contender: no winner
+    with pytest.raises(ValueError, match="best"):
+        column_winners(t, "lowest")

@@ -274,21 +274,18 @@ def _warn_case_mismatch(cm: pd.DataFrame, baseline: str) -> list[str]:
 _TABLE_III_METRICS: tuple[tuple[str, int], ...] = (("cr", 2), ("mdpe_pct", 2))
 
 
-def patient_model_table(name: str, title: str, table: pd.DataFrame, *, better: str,
-                        digits: int = 4, caption: str = "") -> Table:
+def patient_model_table(name: str, title: str, table: pd.DataFrame, winners: Mapping[str, str],
+                        *, digits: int = 4, caption: str = "") -> Table:
     """A ``sim compare`` table (models x features) with each feature's winner marked.
 
-    ``better`` is "higher" (R²) or "lower" (RMSE); a model without a value for a feature
-    (PK/PD predicts BIS, CP and CE only) shows a dash and is not ranked there.
+    ``winners`` maps a feature to its winning model
+    (:func:`vdmadrl.sim.compare.column_winners`); a model without a value for a feature
+    (PK/PD predicts BIS, CP and CE only) shows a dash.
     """
-    if better not in ("higher", "lower"):
-        raise ValueError(f"better must be 'higher' or 'lower', got {better!r}")
     table = table.astype(float)
     marks = pd.DataFrame("", index=table.index, columns=table.columns)
-    for col in table.columns:
-        v = table[col][np.isfinite(table[col])]
-        if len(v) >= 2 and v.max() != v.min():
-            marks.loc[v.idxmax() if better == "higher" else v.idxmin(), col] = "best"
+    for col, model in winners.items():
+        marks.loc[model, col] = "best"
     data = table.map(lambda x: _fmt(x, digits))
     return Table(name, title, data, marks=marks, numeric=table, caption=caption)
 

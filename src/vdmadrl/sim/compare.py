@@ -65,6 +65,7 @@ from vdmadrl.sim.registry import MODEL_NAMES, make_model
 __all__ = [
     "CompareResult",
     "authors_scale",
+    "column_winners",
     "compare_models",
     "fit_model",
     "open_loop",
@@ -222,16 +223,34 @@ def _complete(table: pd.DataFrame) -> pd.Index:
     return table.index[table[feats].notna().all(axis=1)]
 
 
+def _contenders(table: pd.DataFrame, feat: str) -> pd.Series:
+    """The values competing for ``feat``: the models with one; the total is contested only
+    by models that predict every feature."""
+    col = table[feat].dropna()
+    return col[col.index.isin(_complete(table))] if feat == "total" else col
+
+
+def column_winners(table: pd.DataFrame, best: str) -> dict[str, str]:
+    """The winning model of each feature column of a comparison table (models x features):
+    ``best`` is "min" (RMSE) or "max" (R^2). A column with fewer than two contenders, or
+    where all tie, has no winner."""
+    if best not in ("min", "max"):
+        raise ValueError(f"best must be 'min' or 'max', got {best!r}")
+    out = {}
+    for feat in table.columns:
+        col = _contenders(table, feat)
+        if len(col) >= 2 and col.max() != col.min():
+            out[feat] = str(col.idxmin() if best == "min" else col.idxmax())
+    return out
+
+
 def _winners(tables: dict[str, pd.DataFrame]) -> pd.DataFrame:
-    """Best model per feature (lowest mean RMSE, highest mean R^2); the total is contested
-    only by models that predict every feature."""
+    """Best model per feature (lowest mean RMSE, highest mean R^2), :func:`column_winners`'s
+    rule."""
     rows = []
-    full = _complete(tables["rmse_scaled"])
     for feat in tables["rmse_scaled"].columns:
-        rm = tables["rmse_scaled"][feat].dropna()
-        r2 = tables["r2"][feat].dropna()
-        if feat == "total":
-            rm, r2 = rm[rm.index.isin(full)], r2[r2.index.isin(full)]
+        rm = _contenders(tables["rmse_scaled"], feat)
+        r2 = _contenders(tables["r2"], feat)
         rows.append({"feature": feat,
                      "best_rmse": rm.idxmin() if len(rm) else "",
                      "best_rmse_value": rm.min() if len(rm) else np.nan,
@@ -448,6 +467,7 @@ def compare_models(
 def _md_table(df: pd.DataFrame, best: str, fmt: str) -> str:
     cols = list(df.columns)
     full = _complete(df)
+    winners = column_winners(df, best)
     lines = ["| model | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for model, row in df.iterrows():
         cells = []
@@ -455,16 +475,11 @@ def _md_table(df: pd.DataFrame, best: str, fmt: str) -> str:
             v = row[c]
             if pd.isna(v):
                 cells.append("-")
-                continue
-            col = df[c].dropna()
-            if c == "total":
-                col = col[col.index.isin(full)]
-                if model not in full:
-                    cells.append(format(v, fmt) + " (partial)")
-                    continue
-            is_best = (v == col.min()) if best == "min" else (v == col.max())
-            s = format(v, fmt)
-            cells.append(f"**{s}**" if is_best and len(col) > 1 else s)
+            elif c == "total" and model not in full:
+                cells.append(format(v, fmt) + " (partial)")
+            else:
+                s = format(v, fmt)
+                cells.append(f"**{s}**" if winners.get(c) == model else s)
         lines.append(f"| {model} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
