@@ -45,7 +45,7 @@ def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: 
     from vdmadrl.marl.config import TrainConfig
     from vdmadrl.marl.train import run_training
     from vdmadrl.sim.simulator import load_simulator
-    from vdmadrl.sim.spaces import transitions_from_dataset
+    from vdmadrl.sim.training import run_levels, training_env, training_transitions
 
     torch.set_num_threads(1)
     base = config or TrainConfig()
@@ -55,12 +55,13 @@ def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: 
     sim = load_simulator(sim_dir)
     out = Path(out)
     if mode == "online":
-        env = sim.batched_env(train, batch_size=batch_cases)
+        env = training_env(sim, train, cfg, batch_size=batch_cases, seed=seed)
         result = run_training(cfg, out, env=env, case_ids=np.unique(train["caseid"].to_numpy()),
                               resume=resume, progress=progress)
     else:
-        ts = TransitionSet.from_transitions(transitions_from_dataset(train, sim.encoder, sim.levels))
-        result = run_training(cfg, out, transitions=ts, n_actions=sim.levels.n_levels,
+        ts = TransitionSet.from_transitions(training_transitions(sim, train, cfg))
+        result = run_training(cfg, out, transitions=ts,
+                              n_actions=run_levels(sim, train, cfg).n_levels,
                               resume=resume, progress=progress)
     inputs = {"data": str(data), "sim": str(sim_dir),
               "replicate": int(seed if replicate is None else replicate)}

@@ -1,0 +1,91 @@
+"""The training side of a run: its env (online) and its transitions (offline), built from the
+run's :class:`~vdmadrl.marl.config.TrainConfig` in one place.
+
+The paper's run is the default of every option: the simulator's fitted model as the
+dynamics, the Gaussian BIS reward with sigma 20, the simulator's action levels and the
+encoded state as the agents' input. The options of the robust-agent study
+(:class:`~vdmadrl.marl.config.TrainEnvConfig`, :class:`~vdmadrl.marl.config.InputsConfig`)
+each enter at one step of the composition below:
+
+1. :func:`run_levels`: the action levels of the run (the simulator's, or refitted);
+2. :func:`train_dynamics`: what moves the patients (the model, an ensemble, the physiology
+   engine on virtual patients, or a mix);
+3. :func:`train_reward`: the reward the agents learn from;
+4. :func:`wrap_env`: wrappers over the batched env (uncertainty penalty and halting, action
+   change penalty, extra agent inputs).
+
+:func:`training_env` and :func:`training_transitions` compose them for the online and the
+offline mode.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pandas as pd
+
+from vdmadrl.sim.reward import RewardFn, get_reward
+from vdmadrl.sim.spaces import ActionLevels, Transitions, transitions_from_dataset
+
+__all__ = ["run_levels", "train_dynamics", "train_reward", "training_env",
+           "training_transitions", "wrap_env"]
+
+
+def run_levels(sim: Any, train: pd.DataFrame, config: Any) -> ActionLevels:
+    """The run's action levels: the simulator's unless the config asks for others."""
+    env = config.env
+    if env.n_levels is None and not env.levels_per_kg:
+        return sim.levels
+    raise NotImplementedError("n_levels / levels_per_kg are not implemented yet")
+
+
+def train_dynamics(sim: Any, train: pd.DataFrame, config: Any, *, seed: int) -> Any:
+    """The dynamics of the online training env (a :class:`~vdmadrl.sim.dynamics.Dynamics`)."""
+    env = config.env
+    if env.source != "model":
+        raise NotImplementedError(f"source={env.source!r} is not implemented yet")
+    if env.ensemble > 1 or env.residual_noise:
+        raise NotImplementedError("ensemble / residual_noise are not implemented yet")
+    return sim.dynamics()
+
+
+def train_reward(config: Any) -> RewardFn:
+    """The reward the agents learn from: the Gaussian BIS reward with the run's sigma."""
+    sigma = float(config.env.reward_sigma)
+    return get_reward("gaussian") if sigma == 20.0 else get_reward("gaussian", sigma=sigma)
+
+
+def wrap_env(env: Any, config: Any) -> Any:
+    """The wrappers the config asks for, over a batched env."""
+    e = config.env
+    if e.mopo_lambda > 0 or e.morel_threshold is not None:
+        raise NotImplementedError("mopo_lambda / morel_threshold are not implemented yet")
+    if e.action_change_penalty > 0:
+        raise NotImplementedError("action_change_penalty is not implemented yet")
+    if config.inputs.features or config.inputs.stack > 1:
+        raise NotImplementedError("agent inputs are not implemented yet")
+    return env
+
+
+def training_env(sim: Any, train: pd.DataFrame, config: Any, *, batch_size: int,
+                 seed: int) -> Any:
+    """The online training env of a run over the cases of ``train``."""
+    from vdmadrl.sim.env import BatchedAnesthesiaEnv, CaseTable
+
+    env = BatchedAnesthesiaEnv(train_dynamics(sim, train, config, seed=seed),
+                               CaseTable.from_dataset(train), sim.encoder,
+                               run_levels(sim, train, config), batch_size=batch_size,
+                               reward_fn=train_reward(config))
+    return wrap_env(env, config)
+
+
+def training_transitions(sim: Any, train: pd.DataFrame, config: Any) -> Transitions:
+    """The offline transitions of a run: the recorded cases with the run's levels, reward and
+    agent inputs."""
+    if config.env.action_change_penalty > 0:
+        raise NotImplementedError("action_change_penalty is not implemented yet")
+    if config.inputs.features or config.inputs.stack > 1:
+        raise NotImplementedError("agent inputs are not implemented yet")
+    return transitions_from_dataset(train, sim.encoder, run_levels(sim, train, config),
+                                    train_reward(config))
+
