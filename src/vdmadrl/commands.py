@@ -41,8 +41,8 @@ def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: 
     import torch
 
     from vdmadrl.data.dataset import load_dataset
-    from vdmadrl.marl.buffer import TransitionSet
     from vdmadrl.marl.config import TrainConfig
+    from vdmadrl.marl.recurrent import offline_dataset
     from vdmadrl.marl.train import run_training
     from vdmadrl.sim.simulator import load_simulator
     from vdmadrl.sim.training import run_levels, training_env, training_transitions
@@ -59,7 +59,7 @@ def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: 
         result = run_training(cfg, out, env=env, case_ids=np.unique(train["caseid"].to_numpy()),
                               resume=resume, progress=progress)
     else:
-        ts = TransitionSet.from_transitions(training_transitions(sim, train, cfg))
+        ts = offline_dataset(training_transitions(sim, train, cfg), cfg.learner)
         result = run_training(cfg, out, transitions=ts,
                               n_actions=run_levels(sim, train, cfg).n_levels,
                               resume=resume, progress=progress)

@@ -148,7 +148,9 @@ class GreedyAgentPolicy:
         meta: its labels.
 
     The agents' "previous action" input is the env's (``obs.last_actions``), which starts at
-    :data:`~vdmadrl.sim.spaces.NO_PREVIOUS_ACTION` as in training.
+    :data:`~vdmadrl.sim.spaces.NO_PREVIOUS_ACTION` as in training. Recurrent agents (a
+    learner with ``initial_hidden``, :class:`~vdmadrl.marl.recurrent.RecurrentLearner`)
+    carry their hidden state from one ``act`` to the next; :meth:`reset` zeroes it.
     """
 
     output: Literal["levels", "ml"] = "levels"
@@ -156,6 +158,7 @@ class GreedyAgentPolicy:
     def __init__(self, learner: Any, meta: PolicyMeta) -> None:
         self.learner = learner
         self.meta = meta
+        self._hidden: Any = None
 
     @classmethod
     def from_run(cls, run_dir: str | Path, *, name: str | None = None) -> GreedyAgentPolicy:
@@ -163,7 +166,7 @@ class GreedyAgentPolicy:
         :func:`vdmadrl.marl.train.run_training`): ``"<mixer>/<mode>/seed<seed>"``, where the
         seed is the run's replicate label in ``inputs.json`` when there is one (a run of the
         ``reproduce`` grid trains with a child seed of the master seed)."""
-        from vdmadrl.marl.learner import Learner
+        from vdmadrl.marl.recurrent import load_learner
 
         run_dir = Path(run_dir)
         model, cfg_path = run_dir / "model.pt", run_dir / "config.json"
@@ -176,17 +179,24 @@ class GreedyAgentPolicy:
         if inputs.exists():  # a run of a grid is labelled by its replicate, not its child seed
             seed = int(json.loads(inputs.read_text()).get("replicate", seed))
         meta = PolicyMeta(name or f"{mixer}/{mode}/seed{seed}", mixer=mixer, mode=mode, seed=seed)
-        return cls(Learner.load(model), meta)
+        return cls(load_learner(model), meta)
 
     def reset(self, obs: Observation) -> None:
-        pass
+        if hasattr(self.learner, "initial_hidden"):
+            self._hidden = self.learner.initial_hidden(obs.batch_size)
 
     def act(self, obs: Observation) -> np.ndarray:
         import torch
 
+        state = torch.from_numpy(np.asarray(obs.state, np.float32))
+        last = torch.from_numpy(np.asarray(obs.last_actions, np.int64))
         with torch.no_grad():
-            a = self.learner.greedy_actions(torch.from_numpy(np.asarray(obs.state, np.float32)),
-                                            torch.from_numpy(np.asarray(obs.last_actions, np.int64)))
+            if hasattr(self.learner, "initial_hidden"):
+                if self._hidden is None:
+                    raise ValueError("a recurrent policy must be reset before it acts")
+                a, self._hidden = self.learner.greedy_step(state, last, self._hidden)
+            else:
+                a = self.learner.greedy_actions(state, last)
         return np.asarray(a.cpu().numpy(), dtype=np.int64)
 
 

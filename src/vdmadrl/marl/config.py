@@ -50,6 +50,19 @@ class LearnerConfig:
     """Hidden widths of each agent's Q MLP (ReLU)."""
     share_agent_params: bool = False
     """False (default): one network per drug. True: one network with a one-hot agent id."""
+    agent: Literal["mlp", "gru"] = "mlp"
+    """``"mlp"`` (the paper): feed-forward agents on the current step, trained on single
+    transitions. ``"gru"``: recurrent agents (fc, GRUCell, fc as pymarl's RNN agent) trained
+    on chunks of episodes (:mod:`vdmadrl.marl.recurrent`); ``agent_hidden`` is then unused."""
+    rnn_hidden: int = 64
+    """``"gru"``: width of the fc layer and of the GRU hidden state (pymarl: 64)."""
+    sequence_length: int = 32
+    """``"gru"``: steps per replayed chunk of an episode (32 steps = 16 min), burn-in
+    included; a minibatch holds ``batch_size`` chunks."""
+    burn_in: int = 8
+    """``"gru"``: the first steps of a chunk that starts inside an episode only warm up the
+    hidden state (no loss, no gradient; R2D2). A chunk at an episode's start has none: its
+    zero initial state is exact. Must be < ``sequence_length``."""
     n_actions_per_agent: tuple[int, ...] | None = None
     """Number of valid action levels of each agent when they differ; actions are padded to
     the largest and the padding is masked in every max/argmax. None: all agents use all."""
@@ -105,6 +118,14 @@ class LearnerConfig:
             raise ValueError(f"agent_hidden widths must be >= 1, got {self.agent_hidden}")
         if self.n_actions_per_agent is not None and any(k < 1 for k in self.n_actions_per_agent):
             raise ValueError(f"n_actions_per_agent must be >= 1, got {self.n_actions_per_agent}")
+        if self.agent not in ("mlp", "gru"):
+            raise ValueError(f"agent must be 'mlp' or 'gru', got {self.agent!r}")
+        for name in ("rnn_hidden", "sequence_length"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.burn_in < self.sequence_length:
+            raise ValueError(f"burn_in must be in [0, sequence_length={self.sequence_length}), "
+                             f"got {self.burn_in}")
 
 
 @dataclass(frozen=True)

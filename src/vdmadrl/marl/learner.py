@@ -60,6 +60,9 @@ class Learner:
 
     def __init__(self, *, n_agents: int, n_actions: int, state_dim: int,
                  config: LearnerConfig, seed: int = 0):
+        if config.agent != "mlp":
+            raise ValueError(f"Learner holds feed-forward agents; agent={config.agent!r} needs "
+                             "vdmadrl.marl.recurrent.make_learner")
         self.n_agents, self.n_actions, self.state_dim = n_agents, n_actions, state_dim
         self.config = config
         self.seed = seed

@@ -12,6 +12,11 @@ Exploration, as the paper writes it: ``eps(t) = max(0.1, 0.8 - 0.01 t)`` with ``
 step within the case. It reaches the floor of 0.1 after 70 steps (35 min of a 30-s-step
 case), so most of every case runs at 0.1. ``epsilon_schedule="per_episode"`` uses the case's
 index instead of ``t`` (the other reading of the paper).
+
+Recurrent agents (``LearnerConfig.agent = "gru"``, :mod:`vdmadrl.marl.recurrent`) act from
+a hidden state that is zero at each case's start and carried from step to step; their
+replay is a :class:`~vdmadrl.marl.sequences.SequenceBuffer` of whole episodes, sampled as
+``batch_size`` chunks.
 """
 
 from __future__ import annotations
@@ -26,6 +31,8 @@ import torch
 from vdmadrl.marl.buffer import ReplayBuffer
 from vdmadrl.marl.config import OnlineConfig
 from vdmadrl.marl.learner import Learner
+from vdmadrl.marl.recurrent import RecurrentLearner, check_data, replay_buffer
+from vdmadrl.marl.sequences import SequenceBuffer
 
 __all__ = [
     "BatchedEnv",
@@ -127,9 +134,10 @@ def epsilon_greedy(greedy: np.ndarray, eps: np.ndarray, n_actions: np.ndarray,
     return np.where(explore, random, greedy).astype(np.int64)
 
 
-def rollout_round(env: BatchedEnv, learner: Learner, case_ids: np.ndarray, active: np.ndarray,
-                  *, config: OnlineConfig, first_episode: int, rng: np.random.Generator,
-                  env_seed: int, buffer: ReplayBuffer) -> list[dict[str, float]]:
+def rollout_round(env: BatchedEnv, learner: Learner | RecurrentLearner, case_ids: np.ndarray,
+                  active: np.ndarray, *, config: OnlineConfig, first_episode: int,
+                  rng: np.random.Generator, env_seed: int,
+                  buffer: ReplayBuffer | SequenceBuffer) -> list[dict[str, float]]:
     """Roll out B cases to their ends with epsilon-greedy actions; store the transitions.
 
     Args:
@@ -143,6 +151,8 @@ def rollout_round(env: BatchedEnv, learner: Learner, case_ids: np.ndarray, activ
     b = env.batch_size
     n_avail = np.array(learner.config.n_actions_per_agent or [env.n_actions] * env.n_agents)
     state = env.reset(case_ids, seed=env_seed)
+    # recurrent agents (marl.recurrent): a zero hidden state at each case's start, carried on
+    hidden = learner.initial_hidden(b) if learner.config.agent == "gru" else None
     last = np.array(env.last_actions, dtype=np.int64)  # the env's "no previous action"
     live = np.asarray(active, dtype=bool).copy()
     ret = np.zeros(b)
@@ -156,13 +166,18 @@ def rollout_round(env: BatchedEnv, learner: Learner, case_ids: np.ndarray, activ
         else:
             eps = epsilon(episode_idx, start=config.epsilon_start, decay=config.epsilon_decay,
                           minimum=config.epsilon_min)
-        greedy = learner.greedy_actions(torch.from_numpy(np.asarray(state, np.float32)),
-                                        torch.from_numpy(last)).numpy()
+        obs = torch.from_numpy(np.asarray(state, np.float32)), torch.from_numpy(last)
+        if hidden is None:
+            greedy = learner.greedy_actions(*obs).numpy()
+        else:
+            greedy_t, hidden = learner.greedy_step(*obs, hidden)
+            greedy = greedy_t.numpy()
         actions = epsilon_greedy(greedy, eps, n_avail, rng)
         next_state, reward, terminated, truncated, _ = env.step(actions)
+        rows = {} if hidden is None else {"episode": episode_idx[live]}  # a SequenceBuffer's
         buffer.add(state=state[live], actions=actions[live], last_actions=last[live],
                    reward=reward[live], next_state=next_state[live],
-                   terminated=terminated[live], truncated=truncated[live])
+                   terminated=terminated[live], truncated=truncated[live], **rows)
         ret[live] += reward[live]
         length[live] += 1
         live &= ~(terminated | truncated)
@@ -173,8 +188,9 @@ def rollout_round(env: BatchedEnv, learner: Learner, case_ids: np.ndarray, activ
             for i in range(b) if active[i]]
 
 
-def train_online(env: BatchedEnv, learner: Learner, case_ids: np.ndarray, config: OnlineConfig,
-                 *, generators: OnlineGenerators, buffer: ReplayBuffer | None = None,
+def train_online(env: BatchedEnv, learner: Learner | RecurrentLearner, case_ids: np.ndarray,
+                 config: OnlineConfig, *, generators: OnlineGenerators,
+                 buffer: ReplayBuffer | SequenceBuffer | None = None,
                  state: OnlineState | None = None,
                  on_update: Callable[[dict[str, float]], None] | None = None,
                  on_round: Callable[[OnlineState, list[dict[str, float]]], None] | None = None,
@@ -204,7 +220,8 @@ def train_online(env: BatchedEnv, learner: Learner, case_ids: np.ndarray, config
             raise ValueError(f"env.{name}={getattr(env, name)} but learner.{name}="
                              f"{getattr(learner, name)}")
     if buffer is None:
-        buffer = ReplayBuffer(config.buffer_capacity, env.state_dim, env.n_agents)
+        buffer = replay_buffer(learner.config, config.buffer_capacity, env.state_dim, env.n_agents)
+    check_data(learner.config, buffer)
     state = OnlineState() if state is None else state
     b = env.batch_size
     n_rounds = -(-case_ids.size // b)

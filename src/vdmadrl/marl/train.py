@@ -11,7 +11,8 @@ the ``progress`` callback. Files written to ``out_dir``:
 * ``episodes.csv`` (online): return and length of every training case;
 * ``checkpoint.pt``: the latest resumable state (learner, optimiser, replay buffer, RNG
   states, counters), written atomically every ``checkpoint_every`` gradient steps;
-* ``model.pt``: the final learner (:meth:`Learner.load`).
+* ``model.pt``: the final learner (:meth:`Learner.load`; ``marl.recurrent.load_learner``
+  loads either agent type).
 
 ``resume=True`` continues from ``checkpoint.pt`` and reaches the same result as an
 uninterrupted run: every random draw comes from named generators whose states are saved,
@@ -37,11 +38,13 @@ from typing import Any
 import numpy as np
 
 from vdmadrl.io import damaged, load_torch, read_json, save_torch, write_json, write_text
-from vdmadrl.marl.buffer import ReplayBuffer, TransitionSet
+from vdmadrl.marl.buffer import TransitionSet
 from vdmadrl.marl.config import TrainConfig, config_to_dict
 from vdmadrl.marl.learner import Learner
 from vdmadrl.marl.offline import train_offline
 from vdmadrl.marl.online import BatchedEnv, OnlineGenerators, OnlineState, train_online
+from vdmadrl.marl.recurrent import RecurrentLearner, check_data, make_learner, replay_buffer
+from vdmadrl.marl.sequences import SequenceSet
 
 __all__ = ["TrainResult", "run_training"]
 
@@ -59,7 +62,7 @@ class TrainResult:
     """What a run produced."""
 
     out_dir: Path
-    learner: Learner
+    learner: Learner | RecurrentLearner
     n_updates: int
     env_steps: int
     episodes: int
@@ -153,7 +156,8 @@ def _json_roundtrip(d: dict[str, Any]) -> dict[str, Any]:
 
 
 def run_training(config: TrainConfig, out_dir: str | Path, *, env: BatchedEnv | None = None,
-                 case_ids: np.ndarray | None = None, transitions: TransitionSet | None = None,
+                 case_ids: np.ndarray | None = None,
+                 transitions: TransitionSet | SequenceSet | None = None,
                  n_actions: int | None = None, resume: bool = False,
                  progress: Progress | None = None) -> TrainResult:
     """Train one mixer online (in ``env`` over ``case_ids``) or offline (on ``transitions``).
@@ -163,7 +167,8 @@ def run_training(config: TrainConfig, out_dir: str | Path, *, env: BatchedEnv | 
         out_dir: run directory (created).
         env: online mode: the batched patient-model env.
         case_ids: online mode: ``(C,)`` training case ids.
-        transitions: offline mode: the recorded transitions.
+        transitions: offline mode: the recorded transitions (a :class:`SequenceSet` for
+            ``config.learner.agent = "gru"``: ``marl.recurrent.offline_dataset`` builds either).
         n_actions: offline mode: number of action levels K (levels absent from the data
             still exist); online mode takes ``env.n_actions``.
         resume: continue from ``out_dir/checkpoint.pt`` (a fresh start if there is none).
@@ -183,6 +188,7 @@ def run_training(config: TrainConfig, out_dir: str | Path, *, env: BatchedEnv | 
     else:
         if transitions is None or n_actions is None:
             raise ValueError("offline training needs transitions= and n_actions=")
+        check_data(config.learner, transitions)
         dims = {"n_agents": transitions.n_agents, "n_actions": int(n_actions),
                 "state_dim": transitions.state_dim}
 
@@ -199,9 +205,10 @@ def run_training(config: TrainConfig, out_dir: str | Path, *, env: BatchedEnv | 
             (out / name).unlink(missing_ok=True)
     write_json(out / CONFIG_FILE, cfg_dict, indent=2)
 
-    learner = Learner(**dims, config=config.learner, seed=config.seed)
+    learner = make_learner(**dims, config=config.learner, seed=config.seed)
     generators = OnlineGenerators.from_seed(config.seed)
-    buffer = ReplayBuffer(config.online.buffer_capacity, dims["state_dim"], dims["n_agents"])
+    buffer = replay_buffer(config.learner, config.online.buffer_capacity, dims["state_dim"],
+                           dims["n_agents"])
     online_state = OnlineState()
     if checkpoint is not None:
         try:

@@ -1,0 +1,607 @@
+"""Recurrent (GRU) agents trained on chunks of episodes: ``LearnerConfig.agent = "gru"``.
+
+The agent network is pymarl's default RNN agent (``rnn_agent.py``): ``fc -> ReLU -> GRUCell
+-> fc``, one per drug or one shared with a one-hot agent id, whose input at step ``t`` is
+what the feed-forward agents see (the encoded state and a one-hot of the agent's own
+previous action) and whose hidden state carries the episode so far. It is zero at an
+episode's start (pymarl's ``init_hidden``).
+
+:class:`RecurrentLearner` is :class:`~vdmadrl.marl.learner.Learner` for such agents: the same
+losses (:mod:`vdmadrl.marl.losses`), the same mixers, unchanged, and the same update, term by
+term (double-Q target, WQMIX weighting and Q*, QTRAN penalties, joint CQL, grad clip, target
+copies), applied to every trained step of a :class:`~vdmadrl.marl.sequences.SequenceBatch`:
+
+1. unroll the online agents over each chunk from a zero hidden state; after a chunk's
+   burn-in the hidden state is detached (R2D2: burn-in only warms it up), so no gradient
+   reaches the burn-in steps' inputs;
+2. unroll the target agents the same way (no gradient); the agents' values at ``s_{t+1}``
+   are one more GRU step from the hidden state after ``t`` on ``(s_{t+1}, u_t)``, so the
+   target is exact at the last step of a chunk as well;
+3. flatten ``(B, L)`` to ``B L`` rows: the mixers see the global state of each step, as for
+   the feed-forward agents, and every mean is a masked mean over the trained steps
+   (``SequenceBatch.mask``: inside the episode and after burn-in).
+
+The central Q* of CW/OW-QMIX stays the mixer's own feed-forward head on ``(s_t, u_{t-1})``
+(the mixers are unchanged), where the wqmix code gives it a recurrent agent of its own.
+
+Acting: :meth:`RecurrentLearner.greedy_step` carries the hidden state from step to step
+(the online rollout and :class:`~vdmadrl.eval.policies.GreedyAgentPolicy`);
+:meth:`RecurrentLearner.greedy_actions` without ``hidden`` is the first step of an episode.
+
+Selecting by ``config.agent`` (one place): :func:`learner_class`, :func:`make_learner`,
+:func:`load_learner`, :func:`replay_buffer` and :func:`offline_dataset`.
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from vdmadrl.io import damaged, load_torch, save_torch
+from vdmadrl.marl import losses
+from vdmadrl.marl.buffer import ReplayBuffer, TransitionSet
+from vdmadrl.marl.config import LearnerConfig, config_from_dict, config_to_dict
+from vdmadrl.marl.learner import Learner
+from vdmadrl.marl.mixers import make_mixer, mixer_class
+from vdmadrl.marl.networks import GroupedLinear, one_hot_actions
+from vdmadrl.marl.sequences import SequenceBatch, SequenceBuffer, SequenceSet
+
+__all__ = [
+    "AGENTS",
+    "GroupedGRUCell",
+    "check_data",
+    "RecurrentAgentQNetworks",
+    "RecurrentLearner",
+    "learner_class",
+    "load_learner",
+    "make_learner",
+    "offline_dataset",
+    "replay_buffer",
+]
+
+_FORMAT = 1
+
+
+class GroupedGRUCell(nn.Module):
+    """G independent GRU cells: ``x (G, R, in), h (G, R, H) -> h' (G, R, H)``.
+
+    The equations and the initialisation (uniform in +-1/sqrt(H)) of ``torch.nn.GRUCell``::
+
+        r = sigmoid(W_ir x + b_ir + W_hr h + b_hr)
+        z = sigmoid(W_iz x + b_iz + W_hz h + b_hz)
+        n = tanh(W_in x + b_in + r * (W_hn h + b_hn))
+        h' = (1 - z) * n + z * h
+    """
+
+    def __init__(self, n_groups: int, in_features: int, hidden: int):
+        super().__init__()
+        self.hidden = hidden
+        self.ih = GroupedLinear(n_groups, in_features, 3 * hidden)
+        self.hh = GroupedLinear(n_groups, hidden, 3 * hidden)
+        bound = 1.0 / hidden**0.5
+        with torch.no_grad():
+            for p in self.parameters():
+                p.uniform_(-bound, bound)
+
+    def forward(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        return self.step(self.ih(x), h)
+
+    def step(self, gi: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        """One step from the input projection ``gi = self.ih(x)`` (computed for a whole
+        sequence at once by :meth:`RecurrentAgentQNetworks.unroll`)."""
+        i_r, i_z, i_n = gi.chunk(3, dim=-1)
+        h_r, h_z, h_n = self.hh(h).chunk(3, dim=-1)
+        r = torch.sigmoid(i_r + h_r)
+        z = torch.sigmoid(i_z + h_z)
+        n = torch.tanh(i_n + r * h_n)
+        return (1.0 - z) * n + z * h
+
+
+class RecurrentAgentQNetworks(nn.Module):
+    """GRU Q networks of all agents: ``(state (B, S), last_actions (B, N), hidden (B, N, H))
+    -> (Q (B, N, K), hidden' (B, N, H))``.
+
+    Args:
+        n_agents: N.
+        state_dim: S.
+        n_actions: K.
+        hidden: H, the width of the fc layer and of the GRU state (pymarl's ``rnn_hidden_dim``).
+        share_params: one shared network with a one-hot agent id (True) or one per agent.
+
+    Example:
+        >>> net = RecurrentAgentQNetworks(2, 15, 5, hidden=8)
+        >>> q, h = net(torch.zeros(4, 15), torch.full((4, 2), -1), net.initial_hidden(4))
+        >>> tuple(q.shape), tuple(h.shape)
+        ((4, 2, 5), (4, 2, 8))
+    """
+
+    def __init__(self, n_agents: int, state_dim: int, n_actions: int, *, hidden: int = 64,
+                 share_params: bool = False):
+        super().__init__()
+        for name, v in (("n_agents", n_agents), ("state_dim", state_dim), ("n_actions", n_actions),
+                        ("hidden", hidden)):
+            if v < 1:
+                raise ValueError(f"{name} must be >= 1, got {v}")
+        self.n_agents, self.state_dim, self.n_actions = n_agents, state_dim, n_actions
+        self.hidden, self.share_params = hidden, share_params
+        g = 1 if share_params else n_agents
+        in_dim = state_dim + n_actions + (n_agents if share_params else 0)
+        self.fc1 = GroupedLinear(g, in_dim, hidden)
+        self.rnn = GroupedGRUCell(g, hidden, hidden)
+        self.fc2 = GroupedLinear(g, hidden, n_actions)
+        if share_params:
+            self.register_buffer("agent_ids", torch.eye(n_agents), persistent=False)
+
+    def initial_hidden(self, batch_size: int) -> torch.Tensor:
+        """The hidden state at an episode's start: zeros ``(B, N, H)``."""
+        return torch.zeros(batch_size, self.n_agents, self.hidden)
+
+    # layout: shared -> (1, B N, .) rows agent-minor; separate -> (N, B, .)
+    def _groups(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, N, D) -> (G, R, D)``."""
+        b = x.shape[0]
+        return x.reshape(1, b * self.n_agents, -1) if self.share_params else x.transpose(0, 1)
+
+    def _ungroup(self, x: torch.Tensor, b: int) -> torch.Tensor:
+        """``(G, R, D) -> (B, N, D)``."""
+        return x.reshape(b, self.n_agents, -1) if self.share_params else x.transpose(0, 1)
+
+    def _inputs(self, state: torch.Tensor, last_actions: torch.Tensor) -> torch.Tensor:
+        """``(M, S), (M, N) -> (M, N, in)``: state, own last action (one-hot), agent id."""
+        if state.ndim != 2 or state.shape[1] != self.state_dim:
+            raise ValueError(f"state must be (B, {self.state_dim}), got {tuple(state.shape)}")
+        m = state.shape[0]
+        if last_actions.shape != (m, self.n_agents):
+            raise ValueError(f"last_actions must be (B, N) = ({m}, {self.n_agents}), got "
+                             f"{tuple(last_actions.shape)}")
+        parts = [state.unsqueeze(1).expand(m, self.n_agents, self.state_dim),
+                 one_hot_actions(last_actions, self.n_actions)]
+        if self.share_params:
+            parts.append(self.agent_ids.unsqueeze(0).expand(m, -1, -1))
+        return torch.cat(parts, dim=-1)
+
+    def _check_hidden(self, hidden: torch.Tensor, b: int) -> None:
+        if hidden.shape != (b, self.n_agents, self.hidden):
+            raise ValueError(f"hidden must be (B, N, H) = ({b}, {self.n_agents}, {self.hidden}), "
+                             f"got {tuple(hidden.shape)}")
+
+    def forward(self, state: torch.Tensor, last_actions: torch.Tensor,
+                hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One step: Q values ``(B, N, K)`` and the next hidden state ``(B, N, H)``."""
+        x = self._inputs(state, last_actions)
+        b = x.shape[0]
+        self._check_hidden(hidden, b)
+        h = self.rnn(torch.relu(self.fc1(self._groups(x))), self._groups(hidden))
+        return self._ungroup(self.fc2(h), b), self._ungroup(h, b)
+
+    def unroll(self, state: torch.Tensor, last_actions: torch.Tensor, *,
+               hidden: torch.Tensor | None = None,
+               detach_after: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Run the agents over sequences.
+
+        Args:
+            state: ``(B, L, S)``.
+            last_actions: ``(B, L, N)``.
+            hidden: ``(B, N, H)`` state before step 0 (zeros when None).
+            detach_after: ``(B,)`` int64, per sequence: detach the hidden state after this
+                many steps (the burn-in; 0 = never), so that nothing before it gets a gradient.
+        Returns:
+            ``q (B, L, N, K)`` and ``hiddens (B, L, N, H)``, the hidden state after each step.
+        """
+        if state.ndim != 3 or last_actions.ndim != 3 or last_actions.shape[:2] != state.shape[:2]:
+            raise ValueError(f"state must be (B, L, S) and last_actions (B, L, N), got "
+                             f"{tuple(state.shape)} and {tuple(last_actions.shape)}")
+        b, l = state.shape[:2]
+        h = self.initial_hidden(b) if hidden is None else hidden
+        self._check_hidden(h, b)
+        # every step's input projection at once, time-major: (G, L, R, .)
+        x = self._inputs(state.transpose(0, 1).reshape(l * b, -1),
+                         last_actions.transpose(0, 1).reshape(l * b, self.n_agents))
+        gx = self._groups(x)
+        gi = self.rnn.ih(torch.relu(self.fc1(gx)))
+        g = gi.shape[0]
+        gi = gi.reshape(g, l, -1, gi.shape[-1])
+        h = self._groups(h)
+        rows_per_b = h.shape[1] // b
+        out = []
+        for t in range(l):
+            h = self.rnn.step(gi[:, t], h)
+            if detach_after is not None:
+                stop = (detach_after == t + 1).repeat_interleave(rows_per_b)
+                if bool(stop.any()):
+                    h = torch.where(stop.view(1, -1, 1), h.detach(), h)
+            out.append(h)
+        hs = torch.stack(out, dim=1)                                       # (G, L, R, H)
+        q = self.fc2(hs.reshape(g, -1, self.hidden)).reshape(g, l, -1, self.n_actions)
+
+        def back(y: torch.Tensor) -> torch.Tensor:   # (G, L, R, D) -> (B, L, N, D)
+            if self.share_params:                    # R = B N, agent-minor
+                return y.reshape(l, b, self.n_agents, -1).transpose(0, 1)
+            return y.permute(2, 1, 0, 3)             # G = N, R = B
+
+        return back(q), back(hs)
+
+
+class RecurrentLearner:
+    """GRU agents, mixer and their targets, trained by :meth:`update` on chunks of episodes.
+
+    Same constructor, attributes and methods as :class:`~vdmadrl.marl.learner.Learner`;
+    :meth:`update` takes a :class:`~vdmadrl.marl.sequences.SequenceBatch` (make one from a
+    transition batch of one-step episodes with ``SequenceBatch.from_steps``); the acting
+    methods take an optional ``hidden (B, N, H)`` (zeros: an episode's first step).
+
+    Example:
+        >>> from vdmadrl.marl.config import LearnerConfig
+        >>> lr = RecurrentLearner(n_agents=2, n_actions=3, state_dim=4,
+        ...                       config=LearnerConfig(mixer="vdn", agent="gru", rnn_hidden=8))
+        >>> a, h = lr.greedy_step(torch.zeros(1, 4), torch.full((1, 2), -1), lr.initial_hidden(1))
+        >>> tuple(a.shape), tuple(h.shape)
+        ((1, 2), (1, 2, 8))
+    """
+
+    def __init__(self, *, n_agents: int, n_actions: int, state_dim: int,
+                 config: LearnerConfig, seed: int = 0):
+        if config.agent != "gru":
+            raise ValueError(f"RecurrentLearner needs config.agent='gru', got {config.agent!r}")
+        self.n_agents, self.n_actions, self.state_dim = n_agents, n_actions, state_dim
+        self.config = config
+        self.seed = seed
+        self.mixer_cls = mixer_class(config.mixer)
+        avail = torch.ones(n_agents, n_actions, dtype=torch.bool)
+        if config.n_actions_per_agent is not None:
+            if len(config.n_actions_per_agent) != n_agents or max(config.n_actions_per_agent) > n_actions:
+                raise ValueError(f"n_actions_per_agent {config.n_actions_per_agent} must have "
+                                 f"{n_agents} entries, each <= n_actions={n_actions}")
+            for i, k in enumerate(config.n_actions_per_agent):
+                avail[i, k:] = False
+        self.avail_actions = avail
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.agents = RecurrentAgentQNetworks(n_agents, state_dim, n_actions,
+                                                  hidden=config.rnn_hidden,
+                                                  share_params=config.share_agent_params)
+            self.mixer = make_mixer(config.mixer, n_agents=n_agents, state_dim=state_dim,
+                                    n_actions=n_actions, **config.mixer_kwargs)
+        self.target_agents = copy.deepcopy(self.agents)
+        self.target_mixer = copy.deepcopy(self.mixer)
+        for p in (*self.target_agents.parameters(), *self.target_mixer.parameters()):
+            p.requires_grad_(False)
+        self.params = [*self.agents.parameters(), *self.mixer.parameters()]
+        if config.optimizer == "adam":
+            self.optimizer: torch.optim.Optimizer = torch.optim.Adam(
+                self.params, lr=config.lr, eps=config.adam_eps, foreach=True)
+        else:
+            self.optimizer = torch.optim.RMSprop(self.params, lr=config.lr,
+                                                 alpha=config.rmsprop_alpha, eps=config.rmsprop_eps,
+                                                 foreach=True)
+        self.n_updates = 0
+        self._joint: torch.Tensor | None = None
+
+    # ------------------------------------------------------------------ acting
+    def _masked(self, q: torch.Tensor) -> torch.Tensor:
+        """``q (..., N, K)`` with unavailable (padded) levels at -inf, for max/argmax."""
+        return q.masked_fill(~self.avail_actions, float("-inf"))
+
+    def initial_hidden(self, batch_size: int) -> torch.Tensor:
+        """Zeros ``(B, N, H)``: the hidden state at an episode's start."""
+        return self.agents.initial_hidden(batch_size)
+
+    def _hidden(self, hidden: torch.Tensor | None, b: int) -> torch.Tensor:
+        return self.initial_hidden(b) if hidden is None else hidden
+
+    def agent_qs(self, state: torch.Tensor, last_actions: torch.Tensor,
+                 hidden: torch.Tensor | None = None, *, target: bool = False) -> torch.Tensor:
+        """Per-agent Q values ``(B, N, K)`` at one step from ``hidden`` (zeros if None)."""
+        net = self.target_agents if target else self.agents
+        return net(state, last_actions, self._hidden(hidden, state.shape[0]))[0]
+
+    @torch.no_grad()
+    def greedy_step(self, state: torch.Tensor, last_actions: torch.Tensor,
+                    hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Greedy actions ``(B, N)`` at this step and the hidden state for the next one."""
+        q, h = self.agents(state, last_actions, hidden)
+        return self._masked(q).argmax(dim=-1), h
+
+    @torch.no_grad()
+    def greedy_actions(self, state: torch.Tensor, last_actions: torch.Tensor,
+                       hidden: torch.Tensor | None = None) -> torch.Tensor:
+        """Decentralised greedy actions ``(B, N)`` from ``hidden`` (None: an episode's start)."""
+        return self.greedy_step(state, last_actions, self._hidden(hidden, state.shape[0]))[0]
+
+    # ------------------------------------------------------------------ joint tables
+    def joint_actions(self) -> torch.Tensor:
+        """All ``K**N`` joint actions ``(J, N)`` (guarded by ``config.max_joint_actions``)."""
+        if self._joint is None:
+            self._joint = losses.joint_actions(self.n_agents, self.n_actions,
+                                               max_joint=self.config.max_joint_actions)
+        return self._joint
+
+    def joint_valid(self) -> torch.Tensor:
+        """``(J,)`` bool: joint actions made of available levels only."""
+        return self.avail_actions[torch.arange(self.n_agents), self.joint_actions()].all(dim=1)
+
+    def _mix_all(self, q: torch.Tensor, state: torch.Tensor, *, target: bool = False,
+                 central: bool = False) -> torch.Tensor:
+        """Mix every joint action: ``q (M, N, K), state (M, S) -> (M, J)``."""
+        joint = self.joint_actions()
+        b, j = q.shape[0], joint.shape[0]
+        idx = joint.unsqueeze(0).expand(b, j, self.n_agents)
+        chosen = q.gather(2, idx.transpose(1, 2)).transpose(1, 2)  # (M, J, N)
+        s_rep = state.unsqueeze(1).expand(b, j, self.state_dim).reshape(b * j, self.state_dim)
+        mixer = self.target_mixer if target else self.mixer
+        if central:
+            return mixer.central_mix(chosen.reshape(b * j, self.n_agents), s_rep).view(b, j)
+        max_q = self._masked(q).max(dim=-1).values.detach()
+        max_rep = max_q.unsqueeze(1).expand(b, j, self.n_agents).reshape(b * j, self.n_agents)
+        out = mixer(chosen.reshape(b * j, self.n_agents), s_rep,
+                    actions=idx.reshape(b * j, self.n_agents), max_agent_qs=max_rep)
+        return out.view(b, j)
+
+    @torch.no_grad()
+    def joint_q_values(self, state: torch.Tensor, last_actions: torch.Tensor,
+                       hidden: torch.Tensor | None = None, *,
+                       central: bool = False) -> torch.Tensor:
+        """Q_tot (or Q* when ``central``) of every joint action at one step from ``hidden``,
+        ``(B, J)``, rows ordered as :meth:`joint_actions`; unavailable ones are -inf."""
+        if central:
+            if not self.mixer_cls.has_central_q:
+                raise ValueError(f"mixer {self.config.mixer!r} has no central Q*")
+            q = self.mixer.central_agent_qs(state, last_actions)
+        else:
+            q = self.agent_qs(state, last_actions, hidden)
+        out = self._mix_all(q, state, central=central)
+        return out.masked_fill(~self.joint_valid(), float("-inf"))
+
+    # ------------------------------------------------------------------ training
+    def _check_batch(self, batch: SequenceBatch) -> None:
+        if not isinstance(batch, SequenceBatch):
+            raise ValueError(f"a RecurrentLearner trains on a SequenceBatch, got "
+                             f"{type(batch).__name__} (SequenceBatch.from_steps converts "
+                             "one-step episodes)")
+        if batch.state.shape[2] != self.state_dim or batch.actions.shape[2] != self.n_agents:
+            raise ValueError(f"batch has state dim {batch.state.shape[2]} and "
+                             f"{batch.actions.shape[2]} agents; learner expects "
+                             f"{self.state_dim} and {self.n_agents}")
+        a = batch.actions
+        if int(a.min()) < 0 or int(a.max()) >= self.n_actions:
+            raise ValueError(f"actions must be in [0, {self.n_actions}), got "
+                             f"[{int(a.min())}, {int(a.max())}]")
+        flat = a.reshape(-1, self.n_agents)
+        if not bool(self.avail_actions.gather(1, flat.T).all()):
+            raise ValueError("batch contains unavailable (padded) action levels")
+        la = batch.last_actions
+        if int(la.min()) < -1 or int(la.max()) >= self.n_actions:
+            raise ValueError(f"last_actions must be in [-1, {self.n_actions})")
+
+    def loss(self, batch: SequenceBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The training loss of ``batch`` (with its graph) and its metric tensors.
+
+        The terms of :meth:`Learner.update`, each a masked mean over the trained steps.
+        """
+        self._check_batch(batch)
+        cfg, cls = self.config, self.mixer_cls
+        b, l = batch.state.shape[:2]
+        m = b * l
+
+        def flat(t: torch.Tensor) -> torch.Tensor:
+            return t.reshape(m, *t.shape[2:])
+
+        q_seq, h_seq = self.agents.unroll(batch.state, batch.last_actions,
+                                          detach_after=batch.burn_in)     # (B, L, N, K/H)
+        s, a, la, s2 = (flat(batch.state), flat(batch.actions), flat(batch.last_actions),
+                        flat(batch.next_state))
+        mask = flat(batch.mask)
+        q = flat(q_seq)                                                   # (M, N, K)
+        chosen = q.gather(2, a.unsqueeze(2)).squeeze(2)                   # (M, N)
+        max_now, greedy_now = self._masked(q.detach()).max(dim=-1)
+
+        with torch.no_grad():
+            _, h_target = self.target_agents.unroll(batch.state, batch.last_actions)
+            # agents' values at s_{t+1}: one more step on (s_{t+1}, u_t) from the state after t
+            q2_target = self.target_agents(s2, a, flat(h_target))[0]
+            q2_select = self.agents(s2, a, flat(h_seq).detach())[0] if cfg.double_q else q2_target
+            greedy_next = self._masked(q2_select).argmax(dim=-1)
+            if cls.has_central_q:
+                next_value = self.target_mixer.central_q(s2, a, greedy_next)
+            else:
+                chosen2 = q2_target.gather(2, greedy_next.unsqueeze(2)).squeeze(2)
+                max2 = self._masked(q2_target).max(dim=-1).values
+                next_value = self.target_mixer(chosen2, s2, actions=greedy_next, max_agent_qs=max2)
+            y = losses.td_target(flat(batch.reward), next_value, flat(batch.terminated), cfg.gamma)
+
+        q_tot = self.mixer(chosen, s, actions=a, max_agent_qs=max_now)
+        metrics: dict[str, torch.Tensor] = {}
+        if cls.has_central_q:
+            central_qs = self.mixer.central_agent_qs(s, la)
+            q_star = self.mixer.central_mix(central_qs.gather(2, a.unsqueeze(2)).squeeze(2), s)
+            with torch.no_grad():
+                central_greedy = self.target_mixer.central_q(s, la, greedy_now)
+            w = cls.weighting(q_tot, y, is_greedy=(a == greedy_now).all(dim=1),
+                              central_target_greedy=central_greedy, alpha=cfg.wqmix_alpha)
+            td = losses.td_loss(q_tot, y, weights=w, mask=mask)
+            central_loss = losses.td_loss(q_star, y, mask=mask)
+            loss = td + central_loss
+            metrics.update(central_loss=central_loss, weight_mean=losses.masked_mean(w, mask))
+        else:
+            td = losses.td_loss(q_tot, y, mask=mask)
+            loss = td
+        if cls.has_state_value:
+            with torch.no_grad():
+                q_jt_greedy = self.mixer(max_now, s, actions=greedy_now)
+            l_opt, l_nopt = losses.qtran_penalties(
+                sum_max_q=self._masked(q).max(dim=-1).values.sum(dim=1),
+                q_jt_greedy=q_jt_greedy, v_jt=self.mixer.state_value(s),
+                sum_chosen_q=chosen.sum(dim=1), q_jt_chosen=q_tot, mask=mask)
+            loss = loss + cfg.qtran_opt_weight * l_opt + cfg.qtran_nopt_weight * l_nopt
+            metrics.update(opt_loss=l_opt, nopt_loss=l_nopt)
+        if cfg.cql_alpha > 0:
+            valid = self.joint_valid()
+            penalty = losses.joint_cql_penalty(self._mix_all(q, s), q_tot, valid=valid, mask=mask)
+            if cls.has_central_q:
+                penalty = penalty + losses.joint_cql_penalty(
+                    self._mix_all(central_qs, s, central=True), q_star, valid=valid, mask=mask)
+            loss = loss + cfg.cql_alpha * penalty
+            metrics["cql_penalty"] = penalty
+        metrics.update(td_loss=td, q_tot_mean=losses.masked_mean(q_tot.detach(), mask),
+                       target_mean=losses.masked_mean(y, mask),
+                       td_abs_mean=losses.masked_mean((q_tot.detach() - y).abs(), mask))
+        return loss, metrics
+
+    def update(self, batch: SequenceBatch) -> dict[str, float]:
+        """One gradient step on ``batch``; the metrics of :meth:`Learner.update`."""
+        loss, metrics = self.loss(batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.config.grad_clip_norm)
+        self.optimizer.step()
+        self.n_updates += 1
+        self._update_targets()
+        first = ("td_loss", "q_tot_mean", "target_mean", "td_abs_mean")
+        out = {"loss": float(loss.detach()), **{k: float(metrics[k].detach()) for k in first},
+               "grad_norm": float(grad_norm)}
+        out.update({k: float(v.detach()) for k, v in metrics.items() if k not in first})
+        return out
+
+    @torch.no_grad()
+    def _update_targets(self) -> None:
+        tau = self.config.target_tau
+        if tau is not None:
+            for online, target in ((self.agents, self.target_agents),
+                                   (self.mixer, self.target_mixer)):
+                for p, tp in zip(online.parameters(), target.parameters(), strict=True):
+                    tp.mul_(1.0 - tau).add_(p, alpha=tau)
+        elif self.n_updates % self.config.target_update_interval == 0:
+            self.hard_update_targets()
+
+    @torch.no_grad()
+    def hard_update_targets(self) -> None:
+        """Copy the online agents and mixer into the targets."""
+        self.target_agents.load_state_dict(self.agents.state_dict())
+        self.target_mixer.load_state_dict(self.mixer.state_dict())
+
+    # ------------------------------------------------------------------ persistence
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue training (the keys of :meth:`Learner.state_dict`)."""
+        return {
+            "format": _FORMAT,
+            "dims": {"n_agents": self.n_agents, "n_actions": self.n_actions,
+                     "state_dim": self.state_dim},
+            "seed": self.seed,
+            "config": config_to_dict(self.config),
+            "agents": self.agents.state_dict(),
+            "mixer": self.mixer.state_dict(),
+            "target_agents": self.target_agents.state_dict(),
+            "target_mixer": self.target_mixer.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "n_updates": self.n_updates,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` output; dims, mixer and agent must match this learner."""
+        if state.get("format") != _FORMAT:
+            raise ValueError(f"unsupported learner checkpoint format {state.get('format')!r}")
+        dims = {"n_agents": self.n_agents, "n_actions": self.n_actions, "state_dim": self.state_dim}
+        if state["dims"] != dims:
+            raise ValueError(f"checkpoint dims {state['dims']} differ from this learner's {dims}")
+        for key in ("mixer", "agent", "rnn_hidden"):
+            saved = state["config"].get(key)
+            if saved != getattr(self.config, key):
+                raise ValueError(f"checkpoint {key} {saved!r} differs from "
+                                 f"{getattr(self.config, key)!r}")
+        self.agents.load_state_dict(state["agents"])
+        self.mixer.load_state_dict(state["mixer"])
+        self.target_agents.load_state_dict(state["target_agents"])
+        self.target_mixer.load_state_dict(state["target_mixer"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.n_updates = int(state["n_updates"])
+
+    def save(self, path: str | Path) -> None:
+        """``torch.save`` of :meth:`state_dict`, atomically."""
+        save_torch(self.state_dict(), path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> RecurrentLearner:
+        """Rebuild from :meth:`save` output; use :func:`load_learner` for either kind."""
+        learner = load_learner(path)
+        if not isinstance(learner, cls):
+            raise ValueError(f"{path} holds a {type(learner).__name__}, not a {cls.__name__}")
+        return learner
+
+
+# ---------------------------------------------------------------------- selection by config.agent
+AGENTS: dict[str, type] = {"mlp": Learner, "gru": RecurrentLearner}
+"""``LearnerConfig.agent`` -> learner class."""
+
+
+def learner_class(agent: str) -> type:
+    """The learner class of an agent type (``"mlp"``: :class:`Learner`)."""
+    if agent not in AGENTS:
+        raise ValueError(f"unknown agent {agent!r}; known: {sorted(AGENTS)}")
+    return AGENTS[agent]
+
+
+def make_learner(*, n_agents: int, n_actions: int, state_dim: int, config: LearnerConfig,
+                 seed: int = 0) -> Learner | RecurrentLearner:
+    """The learner that ``config.agent`` names."""
+    return learner_class(config.agent)(n_agents=n_agents, n_actions=n_actions,
+                                       state_dim=state_dim, config=config, seed=seed)
+
+
+def load_learner(path: str | Path) -> Learner | RecurrentLearner:
+    """Load a saved learner of either kind (:meth:`Learner.load` for ``"mlp"`` models).
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        ValueError: ``path`` is not a vdmadrl model or is damaged (the message names it).
+    """
+    path = Path(path)
+    state = load_torch(path, what="vdmadrl model")
+    if not isinstance(state, dict) or state.get("format") != _FORMAT:
+        raise damaged(path, "vdmadrl model", "no learner state of format 1 in it")
+    try:
+        config = config_from_dict(LearnerConfig, state["config"])
+        cls = learner_class(config.agent)
+        if cls is Learner:
+            return Learner.load(path)
+        learner = cls(**state["dims"], config=config, seed=int(state["seed"]))
+        learner.load_state_dict(state)
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise damaged(path, "vdmadrl model", exc) from None
+    return learner
+
+
+def replay_buffer(config: LearnerConfig, capacity: int, state_dim: int,
+                  n_agents: int) -> ReplayBuffer | SequenceBuffer:
+    """The online replay of the agent type: transitions (``"mlp"``) or episodes (``"gru"``)."""
+    if config.agent == "gru":
+        return SequenceBuffer(capacity, state_dim, n_agents,
+                              sequence_length=config.sequence_length, burn_in=config.burn_in)
+    return ReplayBuffer(capacity, state_dim, n_agents)
+
+
+def offline_dataset(transitions: Any, config: LearnerConfig) -> TransitionSet | SequenceSet:
+    """The offline data of the agent type from recorded transitions
+    (``vdmadrl.sim.spaces.Transitions``): a :class:`TransitionSet` (``"mlp"``) or a
+    :class:`SequenceSet` cut by ``caseid`` and ``step`` (``"gru"``)."""
+    if config.agent == "gru":
+        return SequenceSet.from_transitions(transitions, sequence_length=config.sequence_length,
+                                            burn_in=config.burn_in)
+    return TransitionSet.from_transitions(transitions)
+
+
+def check_data(config: LearnerConfig, data: Any) -> None:
+    """Raise a clear ValueError where the replay or offline data do not fit the agent type."""
+    want = (SequenceSet, SequenceBuffer) if config.agent == "gru" else (TransitionSet, ReplayBuffer)
+    if not isinstance(data, want):
+        raise ValueError(f"agent={config.agent!r} trains on {' or '.join(w.__name__ for w in want)},"
+                         f" got {type(data).__name__} (see vdmadrl.marl.recurrent.offline_dataset)")
+    if config.agent == "gru" and (data.sequence_length, data.burn_in) != (
+            config.sequence_length, config.burn_in):
+        raise ValueError(f"the data are cut into chunks of {data.sequence_length} steps with "
+                         f"burn-in {data.burn_in}; the config asks for {config.sequence_length} "
+                         f"and {config.burn_in}")
+
