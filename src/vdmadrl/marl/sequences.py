@@ -374,14 +374,23 @@ class SequenceBuffer:
             self._table = (first[ep], length[ep], start, burn)
         return self._table
 
+    @property
+    def n_chunks(self) -> int:
+        return int(self._chunk_table()[0].size)
+
     def sample(self, batch_size: int, rng: np.random.Generator) -> SequenceBatch:
         """``batch_size`` chunks of the stored episodes, uniformly with replacement."""
         if self._size == 0:
             raise ValueError("cannot sample from an empty sequence buffer (no finished episode)")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        return self.chunks(rng.integers(0, self.n_chunks, size=batch_size))
+
+    def chunks(self, indices: np.ndarray | None = None) -> SequenceBatch:
+        """The chunks at ``indices`` (all when None): stored episodes oldest first, each in
+        :func:`chunk_layout` order."""
         first, length, start, burn = self._chunk_table()
-        c = rng.integers(0, first.size, size=batch_size)
+        c = np.arange(first.size) if indices is None else np.asarray(indices, dtype=np.int64)
         pos = start[c, None] + np.arange(self.sequence_length)[None, :]
         filled = pos < length[c, None]
         rows = (first[c, None] + np.minimum(pos, length[c, None] - 1)) % self.capacity
