@@ -213,6 +213,50 @@ def test_greedy_agents_and_from_run(fake_env, tmp_path):
         GreedyAgentPolicy.from_run(tmp_path)
 
 
+def test_gru_run_loads_and_carries_its_hidden_state(fake_env, tiny_df, tmp_path):
+    """A GRU run (offline, on the tiny cases cut by caseid and step) evaluates through
+    from_run: its actions are the greedy_step chain with the hidden state carried from step
+    to step and zeroed by reset (a second rollout gives the same doses)."""
+    torch = pytest.importorskip("torch")
+    torch.set_num_threads(1)
+    from vdmadrl.marl.config import LearnerConfig, OfflineConfig, TrainConfig
+    from vdmadrl.marl.recurrent import RecurrentLearner, offline_dataset
+    from vdmadrl.marl.train import run_training
+    from vdmadrl.sim.spaces import transitions_from_dataset
+
+    cfg = TrainConfig(mode="offline", seed=3, tensorboard=False,
+                      learner=LearnerConfig(mixer="vdn", agent="gru", rnn_hidden=8,
+                                            sequence_length=6, burn_in=2),
+                      offline=OfflineConfig(n_updates=5, batch_size=4))
+    data = offline_dataset(transitions_from_dataset(tiny_df, fake_env.encoder, fake_env.levels),
+                           cfg.learner)
+    run_training(cfg, tmp_path / "run", transitions=data, n_actions=fake_env.levels.n_levels)
+    pol = GreedyAgentPolicy.from_run(tmp_path / "run")
+    lr = pol.learner
+    assert isinstance(lr, RecurrentLearner) and pol.meta.name == "vdn/offline/seed3"
+    f = rollout(pol, fake_env, fake_env.cases.caseid[:2])
+    g = f[f["caseid"] == fake_env.cases.caseid[0]].sort_values("step")
+    st = fake_env.encoder.transform(np.column_stack([
+        np.tile(fake_env.cases.initial_state[0, :4], (len(g), 1)),
+        g[["bis", "mbp", "hr", "bt", "rr", "ppf_cp", "ppf_ce", "rftn_cp", "rftn_ce"]].to_numpy(),
+        g[["ppf_vol", "rftn_vol"]].to_numpy() + fake_env.cases.initial_state[0, 13:]]))
+    prev, hidden = np.full(2, NO_PREVIOUS_ACTION), lr.initial_hidden(1)
+    for k in range(len(g) - 1):
+        s, la = torch.from_numpy(st[k:k + 1]), torch.from_numpy(prev[None])
+        if k > 0:  # the carried state is not the zero state of a fresh episode
+            assert not torch.allclose(lr.agent_qs(s, la, hidden), lr.agent_qs(s, la))
+        a, hidden = lr.greedy_step(s, la, hidden)
+        a = a.numpy()[0]
+        assert g["ppf_dose"].iloc[k] == fake_env.levels.ml[0, a[0]]
+        assert g["rftn_dose"].iloc[k] == fake_env.levels.ml[1, a[1]]
+        prev = a
+    f2 = rollout(pol, fake_env, fake_env.cases.caseid[:2])
+    np.testing.assert_array_equal(f2["ppf_dose"].to_numpy(), f["ppf_dose"].to_numpy())
+    fresh = GreedyAgentPolicy(lr, pol.meta)
+    with pytest.raises(ValueError, match="reset"):
+        fresh.act(_obs(np.zeros((1, 15))))
+
+
 def test_replay_reproduces_the_recorded_doses(fake_env, tiny_df):
     f = rollout(ReplayPolicy(tiny_df), fake_env)
     for cid, g in f.groupby("caseid"):

@@ -8,11 +8,12 @@ import pytest
 import torch
 
 from vdmadrl.marl.config import LearnerConfig
-from vdmadrl.marl.games import NONMONOTONIC, matrix_game_batch
-from vdmadrl.marl.learner import Learner
+from vdmadrl.marl.games import NONMONOTONIC, matrix_game_batch, two_step_batch
 from vdmadrl.marl.mixers import MIXERS, Mixer, make_mixer, mixer_class
 from vdmadrl.marl.networks import AgentQNetworks
+from vdmadrl.marl.recurrent import RecurrentAgentQNetworks, make_learner
 from vdmadrl.marl.registry import paper_mixers
+from vdmadrl.marl.sequences import SequenceBatch
 
 N, S, K, B = 2, 5, 4, 7
 NAMES = sorted(MIXERS)
@@ -142,12 +143,22 @@ def test_igm_per_agent_argmax_is_joint_argmax(name, seed):
     assert (at_greedy >= table.max(dim=1).values - 1e-5).all()
 
 
+@pytest.mark.parametrize("agent", ["mlp", "gru"])
 @pytest.mark.parametrize("name", NAMES)
-def test_every_parameter_receives_a_gradient(name):
-    """One learner loss backward reaches every trained parameter (agents, mixer, Q*, V_jt)."""
-    cfg = LearnerConfig(mixer=name, agent_hidden=(16,), cql_alpha=0.0)
-    lr = Learner(n_agents=2, n_actions=3, state_dim=1, config=cfg, seed=0)
-    batch = matrix_game_batch(NONMONOTONIC)
+def test_every_parameter_receives_a_gradient(name, agent):
+    """One learner loss backward reaches every trained parameter (agents, mixer, Q*, V_jt).
+
+    GRU agents train on the two-step game's 2-step episodes: from the zero initial state of
+    a one-step episode the hidden-to-hidden weights get no gradient (dL/dW_hh = delta h^T,
+    h = 0), at the second step they do."""
+    cfg = LearnerConfig(mixer=name, agent_hidden=(16,), cql_alpha=0.0, agent=agent,
+                        rnn_hidden=16, sequence_length=2, burn_in=0)
+    if agent == "mlp":
+        lr = make_learner(n_agents=2, n_actions=3, state_dim=1, config=cfg, seed=0)
+        batch = matrix_game_batch(NONMONOTONIC)
+    else:
+        lr = make_learner(n_agents=2, n_actions=2, state_dim=3, config=cfg, seed=0)
+        batch = SequenceBatch.from_steps(two_step_batch(), 2)
     # take a fresh gradient and inspect it before the optimiser step
     seen = {}
     hooks = [p.register_hook(lambda g, n=n: seen.__setitem__(n, g.abs().sum().item()))
@@ -221,10 +232,15 @@ def test_wqmix_central_q_shapes():
         m.central_mix(qs[:, :, 0].unsqueeze(2), state)
 
 
+@pytest.mark.parametrize("agent", ["mlp", "gru"])
 @pytest.mark.parametrize("share", [False, True])
-def test_agent_networks(share):
+def test_agent_networks(share, agent):
     torch.manual_seed(0)
-    net = AgentQNetworks(N, S, K, hidden=(8,), share_params=share)
+    if agent == "mlp":
+        net = AgentQNetworks(N, S, K, hidden=(8,), share_params=share)
+    else:  # one step from the zero hidden state; unroll and memory: tests/marl/test_recurrent
+        gru = RecurrentAgentQNetworks(N, S, K, hidden=8, share_params=share)
+        net = lambda s, la: gru(s, la, gru.initial_hidden(s.shape[0]))[0]  # noqa: E731
     state = torch.randn(B, S)
     last = torch.randint(-1, K, (B, N))
     out = net(state, last)

@@ -100,13 +100,13 @@ def test_grouped_gru_cell_is_torch_gru_cell():
 def test_agent_shapes_unroll_and_memory(share):
     torch.manual_seed(0)
     net = RecurrentAgentQNetworks(N, S, K, hidden=H, share_params=share)
-    b, l = 5, 6
-    state, last = torch.randn(b, l, S), torch.randint(-1, K, (b, l, N))
+    b, n_steps = 5, 6
+    state, last = torch.randn(b, n_steps, S), torch.randint(-1, K, (b, n_steps, N))
     q, hs = net.unroll(state, last)
-    assert q.shape == (b, l, N, K) and hs.shape == (b, l, N, H)
+    assert q.shape == (b, n_steps, N, K) and hs.shape == (b, n_steps, N, H)
     h = net.initial_hidden(b)
     assert h.shape == (b, N, H) and not h.any()
-    for t in range(l):                              # unroll == step by step from zeros
+    for t in range(n_steps):                              # unroll == step by step from zeros
         qt, h = net(state[:, t], last[:, t], h)
         torch.testing.assert_close(qt, q[:, t])
         torch.testing.assert_close(h, hs[:, t])
@@ -135,12 +135,12 @@ def test_chunk_layout_trains_every_step_exactly_once():
     assert ep.tolist() == [0, 0, 0, 1, 2]
     assert start.tolist() == [0, 3, 6, 0, 0] and burn.tolist() == [0, 1, 1, 0, 0]
     for t_len in range(1, 30):
-        for l in (1, 2, 5, 8):
-            for b in range(l):
-                _, start, burn = chunk_layout(np.array([t_len]), l, b)
-                trained = np.concatenate([np.arange(s + w, min(s + l, t_len))
+        for seq_len in (1, 2, 5, 8):
+            for b in range(seq_len):
+                _, start, burn = chunk_layout(np.array([t_len]), seq_len, b)
+                trained = np.concatenate([np.arange(s + w, min(s + seq_len, t_len))
                                           for s, w in zip(start, burn, strict=True)])
-                assert trained.tolist() == list(range(t_len)), (t_len, l, b)
+                assert trained.tolist() == list(range(t_len)), (t_len, seq_len, b)
     with pytest.raises(ValueError, match="burn_in"):
         chunk_layout(np.array([5]), 3, 3)
 

@@ -18,6 +18,7 @@ from vdmadrl.marl.config import (
 )
 from vdmadrl.marl.games import ToyBatchedEnv
 from vdmadrl.marl.learner import Learner
+from vdmadrl.marl.recurrent import RecurrentLearner, load_learner, offline_dataset
 from vdmadrl.marl.train import _CsvLog, run_training
 
 
@@ -25,21 +26,35 @@ class Interrupt(Exception):
     pass
 
 
-def online_config(mixer: str = "qmix", **kw) -> TrainConfig:
+GRU = {"agent": "gru", "rnn_hidden": 16, "sequence_length": 4, "burn_in": 1}
+"""A small GRU agent (``LearnerConfig`` fields)."""
+
+
+def online_config(mixer: str = "qmix", agent: str = "mlp", **kw) -> TrainConfig:
     return TrainConfig(
         mode="online", seed=3, tensorboard=False, checkpoint_every=kw.pop("checkpoint_every", 10),
-        learner=LearnerConfig(mixer=mixer, agent_hidden=(16,), target_update_interval=7),
+        learner=LearnerConfig(mixer=mixer, agent_hidden=(16,), target_update_interval=7,
+                              **(GRU if agent == "gru" else {})),
         online=OnlineConfig(n_epochs=2, batch_size=16, updates_per_case=3, learning_starts=16,
                             buffer_capacity=500))
 
 
-def offline_config(mixer: str = "cw_qmix") -> TrainConfig:
+def offline_config(mixer: str = "cw_qmix", agent: str = "mlp") -> TrainConfig:
     return TrainConfig(
         mode="offline", seed=5, tensorboard=False, checkpoint_every=10,
         learner=LearnerConfig(mixer=mixer, agent_hidden=(16,), target_update_interval=7,
                               cql_alpha=0.1,
-                              mixer_kwargs={"central_embed_dim": 32} if "w_qmix" in mixer else {}),
+                              mixer_kwargs={"central_embed_dim": 32} if "w_qmix" in mixer else {},
+                              **(GRU if agent == "gru" else {})),
         offline=OfflineConfig(n_updates=35, batch_size=16))
+
+
+def offline_data(cfg: TrainConfig, clinician_set):
+    """The clinician cases as the run's agents train on them (``marl.recurrent.offline_dataset``
+    with the ``caseid`` and ``step`` of each row)."""
+    ts, case_ids = clinician_set
+    steps = np.concatenate([np.arange(n) for n in np.unique(case_ids, return_counts=True)[1]])
+    return offline_dataset({**ts.arrays(), "caseid": case_ids, "step": steps}, cfg.learner)
 
 
 def read_csv(path):
@@ -78,9 +93,10 @@ def test_config_from_dict_rejects_unknown_keys():
         config_from_dict(TrainConfig, d)
 
 
-def test_offline_resume_equals_uninterrupted(tmp_path, clinician_set):
-    ts, _ = clinician_set
-    cfg = offline_config()
+@pytest.mark.parametrize("agent", ["mlp", "gru"])
+def test_offline_resume_equals_uninterrupted(tmp_path, clinician_set, agent):
+    cfg = offline_config(agent=agent)
+    ts = offline_data(cfg, clinician_set)
     full = run_training(cfg, tmp_path / "full", transitions=ts, n_actions=3)
 
     def stop_at_27(done, total, info):
@@ -99,9 +115,9 @@ def test_offline_resume_equals_uninterrupted(tmp_path, clinician_set):
     assert read_csv(tmp_path / "full" / "metrics.csv") == read_csv(tmp_path / "cut" / "metrics.csv")
 
 
-@pytest.mark.parametrize("mixer", ["qmix", "qtran"])
-def test_online_resume_equals_uninterrupted(tmp_path, mixer):
-    cfg = online_config(mixer)
+@pytest.mark.parametrize(("mixer", "agent"), [("qmix", "mlp"), ("qtran", "mlp"), ("qmix", "gru")])
+def test_online_resume_equals_uninterrupted(tmp_path, mixer, agent):
+    cfg = online_config(mixer, agent)
     cases = np.arange(6)
     full = run_training(cfg, tmp_path / "full", env=ToyBatchedEnv(2), case_ids=cases)
 
@@ -234,3 +250,28 @@ def _damage_torch_file(path, damage):
         torch.save({"learner": _RunsCode()}, path)
     else:
         torch.save({"weights": torch.zeros(3)}, path)
+
+
+def test_gru_run_saves_loads_and_checks_its_data(tmp_path, clinician_set):
+    """An offline GRU run: config.json round trip, model.pt loads as a RecurrentLearner with
+    the run's parameters (and Learner.load refuses it), and a run refuses data cut for
+    another agent type or another chunk layout."""
+    cfg = offline_config("qmix", agent="gru")
+    res = run_training(cfg, tmp_path / "run", transitions=offline_data(cfg, clinician_set),
+                       n_actions=3)
+    assert isinstance(res.learner, RecurrentLearner) and res.n_updates == 35
+    assert config_from_dict(TrainConfig, json.loads((tmp_path / "run" / "config.json").read_text())) == cfg
+    model = load_learner(tmp_path / "run" / "model.pt")
+    assert isinstance(model, RecurrentLearner) and same_params(model, res.learner)
+    with pytest.raises(ValueError, match="feed-forward"):
+        Learner.load(tmp_path / "run" / "model.pt")
+    ts, _ = clinician_set
+    with pytest.raises(ValueError, match="SequenceSet"):
+        run_training(cfg, tmp_path / "a", transitions=ts, n_actions=3)
+    with pytest.raises(ValueError, match="TransitionSet"):
+        run_training(offline_config("qmix"), tmp_path / "b", transitions=offline_data(cfg, clinician_set),
+                     n_actions=3)
+    other = TrainConfig(**{**cfg.__dict__, "learner": LearnerConfig(
+        **{**cfg.learner.__dict__, "burn_in": 2})})
+    with pytest.raises(ValueError, match="burn-in 1"):
+        run_training(other, tmp_path / "c", transitions=offline_data(cfg, clinician_set), n_actions=3)

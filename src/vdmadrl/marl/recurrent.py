@@ -53,9 +53,9 @@ from vdmadrl.marl.sequences import SequenceBatch, SequenceBuffer, SequenceSet
 __all__ = [
     "AGENTS",
     "GroupedGRUCell",
-    "check_data",
     "RecurrentAgentQNetworks",
     "RecurrentLearner",
+    "check_data",
     "learner_class",
     "load_learner",
     "make_learner",
@@ -195,20 +195,20 @@ class RecurrentAgentQNetworks(nn.Module):
         if state.ndim != 3 or last_actions.ndim != 3 or last_actions.shape[:2] != state.shape[:2]:
             raise ValueError(f"state must be (B, L, S) and last_actions (B, L, N), got "
                              f"{tuple(state.shape)} and {tuple(last_actions.shape)}")
-        b, l = state.shape[:2]
+        b, n_steps = state.shape[:2]
         h = self.initial_hidden(b) if hidden is None else hidden
         self._check_hidden(h, b)
         # every step's input projection at once, time-major: (G, L, R, .)
-        x = self._inputs(state.transpose(0, 1).reshape(l * b, -1),
-                         last_actions.transpose(0, 1).reshape(l * b, self.n_agents))
+        x = self._inputs(state.transpose(0, 1).reshape(n_steps * b, -1),
+                         last_actions.transpose(0, 1).reshape(n_steps * b, self.n_agents))
         gx = self._groups(x)
         gi = self.rnn.ih(torch.relu(self.fc1(gx)))
         g = gi.shape[0]
-        gi = gi.reshape(g, l, -1, gi.shape[-1])
+        gi = gi.reshape(g, n_steps, -1, gi.shape[-1])
         h = self._groups(h)
         rows_per_b = h.shape[1] // b
         out = []
-        for t in range(l):
+        for t in range(n_steps):
             h = self.rnn.step(gi[:, t], h)
             if detach_after is not None:
                 stop = (detach_after == t + 1).repeat_interleave(rows_per_b)
@@ -216,11 +216,11 @@ class RecurrentAgentQNetworks(nn.Module):
                     h = torch.where(stop.view(1, -1, 1), h.detach(), h)
             out.append(h)
         hs = torch.stack(out, dim=1)                                       # (G, L, R, H)
-        q = self.fc2(hs.reshape(g, -1, self.hidden)).reshape(g, l, -1, self.n_actions)
+        q = self.fc2(hs.reshape(g, -1, self.hidden)).reshape(g, n_steps, -1, self.n_actions)
 
         def back(y: torch.Tensor) -> torch.Tensor:   # (G, L, R, D) -> (B, L, N, D)
             if self.share_params:                    # R = B N, agent-minor
-                return y.reshape(l, b, self.n_agents, -1).transpose(0, 1)
+                return y.reshape(n_steps, b, self.n_agents, -1).transpose(0, 1)
             return y.permute(2, 1, 0, 3)             # G = N, R = B
 
         return back(q), back(hs)
@@ -384,8 +384,8 @@ class RecurrentLearner:
         """
         self._check_batch(batch)
         cfg, cls = self.config, self.mixer_cls
-        b, l = batch.state.shape[:2]
-        m = b * l
+        b, n_steps = batch.state.shape[:2]
+        m = b * n_steps
 
         def flat(t: torch.Tensor) -> torch.Tensor:
             return t.reshape(m, *t.shape[2:])

@@ -130,12 +130,12 @@ class SequenceBatch:
     def __post_init__(self) -> None:
         if self.state.ndim != 3:
             raise ValueError(f"state must be (B, L, S), got {tuple(self.state.shape)}")
-        b, l, s = self.state.shape
-        if self.actions.ndim != 3 or self.actions.shape[:2] != (b, l):
-            raise ValueError(f"actions must be (B={b}, L={l}, N), got {tuple(self.actions.shape)}")
+        b, n_steps, s = self.state.shape
+        if self.actions.ndim != 3 or self.actions.shape[:2] != (b, n_steps):
+            raise ValueError(f"actions must be (B={b}, L={n_steps}, N), got {tuple(self.actions.shape)}")
         n = self.actions.shape[2]
-        expect = {"last_actions": (b, l, n), "reward": (b, l), "next_state": (b, l, s),
-                  "terminated": (b, l), "truncated": (b, l), "filled": (b, l), "burn_in": (b,)}
+        expect = {"last_actions": (b, n_steps, n), "reward": (b, n_steps), "next_state": (b, n_steps, s),
+                  "terminated": (b, n_steps), "truncated": (b, n_steps), "filled": (b, n_steps), "burn_in": (b,)}
         for name, shape in expect.items():
             if tuple(getattr(self, name).shape) != shape:
                 raise ValueError(f"{name} must have shape {shape}, got "
@@ -149,8 +149,8 @@ class SequenceBatch:
         for name in ("state", "reward", "next_state"):
             if not getattr(self, name).is_floating_point():
                 raise ValueError(f"{name} must be floating point, got {getattr(self, name).dtype}")
-        if b and (int(self.burn_in.min()) < 0 or int(self.burn_in.max()) >= l):
-            raise ValueError(f"burn_in must be in [0, L={l})")
+        if b and (int(self.burn_in.min()) < 0 or int(self.burn_in.max()) >= n_steps):
+            raise ValueError(f"burn_in must be in [0, L={n_steps})")
 
     def __len__(self) -> int:
         return int(self.state.shape[0])
