@@ -116,7 +116,11 @@ def test_nonmonotonic_additive_mixers_learn_least_squares_fit(mixer, seed, agent
 @pytest.mark.parametrize("agent", AGENTS)
 @pytest.mark.parametrize("seed", SEEDS)
 def test_nonmonotonic_qmix_monotone_projection(seed, agent):
-    lr = train_game("qmix", NONMONOTONIC, 300, seed=seed, agent=agent)
+    """GRU agents at 3e-3: Q_tot swings by up to 0.5 around the projection from one 100
+    updates to the next (seeds 0-2, 1000 updates); at 1e-3 it stays within 0.07 from update
+    200 to 700 and within 0.14 to 1000."""
+    lr = train_game("qmix", NONMONOTONIC, 300, seed=seed, agent=agent,
+                    lr=FAST_LR if agent == "mlp" else 1e-3)
     table = q_table(lr)
     np.testing.assert_allclose(table[0, :], -8.0, atol=0.2)
     np.testing.assert_allclose(table[:, 0], -8.0, atol=0.2)
