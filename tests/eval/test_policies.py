@@ -17,7 +17,6 @@ from vdmadrl.eval.policies import (
     PIDPolicy,
     PolicyMeta,
     ReplayPolicy,
-    groups_by_value,
 )
 from vdmadrl.eval.rollout import rollout
 from vdmadrl.sim.env import BatchedAnesthesiaEnv
@@ -223,11 +222,6 @@ def test_replay_reproduces_the_recorded_doses(fake_env, tiny_df):
         rollout(ReplayPolicy(tiny_df[tiny_df["caseid"] == 1]), fake_env, [2])
 
 
-def test_groups_by_value():
-    g = groups_by_value(np.array([5.0, 0.0, 5.0, 2.0]))
-    assert [x.tolist() for x in g] == [[1], [3], [0, 2]]
-
-
 class FakeClinicianPolicy:
     """Records what the adapter gives it; doses = 0.1 * BIS / 100 mL."""
 
@@ -242,7 +236,9 @@ class FakeClinicianPolicy:
         return 0.1 * bis / 100, np.full(len(bis), 0.05)
 
 
-def test_clinician_adapter_one_clock_per_start_time(fake_env):
+def test_clinician_adapter_gives_each_case_its_own_clock(fake_env):
+    """One clinician for the batch, called with each case's own time: cases starting at
+    100 s, 40 s and 100 s see (100, 40, 100), then 30 s more at every step."""
     made = []
 
     def make(ids):
@@ -250,16 +246,16 @@ def test_clinician_adapter_one_clock_per_start_time(fake_env):
         return made[-1]
 
     ids = fake_env.cases.caseid[:3]
-    start = {int(ids[0]): 100.0, int(ids[1]): 40.0, int(ids[2]): 100.0}
+    start = np.array([100.0, 40.0, 100.0])
     t0 = fake_env.cases.t0_s.copy()
-    t0[fake_env.cases.index_of(ids)] = [start[int(c)] for c in ids]
+    t0[fake_env.cases.index_of(ids)] = start
     env = BatchedAnesthesiaEnv(fake_env.dynamics, dataclasses.replace(fake_env.cases, t0_s=t0),
                                fake_env.encoder, fake_env.levels, batch_size=1)
     f = rollout(ClinicianAdapter(make), env, ids)
-    assert sorted(len(m.case_ids) for m in made) == [1, 2]
-    for m in made:
-        t0 = start[int(m.case_ids[0])]
-        assert [c[0] for c in m.calls[:3]] == [t0, t0 + 30.0, t0 + 60.0]
+    assert len(made) == 1 and made[0].case_ids.tolist() == ids.tolist()
+    for k, (t_s, n, dt_s) in enumerate(made[0].calls[:3]):
+        np.testing.assert_array_equal(t_s, start + 30.0 * k)
+        assert (n, dt_s) == (3, 30.0)
     g = f[f["caseid"] == ids[0]]
     np.testing.assert_allclose(g["ppf_dose"].to_numpy()[:-1], 0.1 * g["bis"].to_numpy()[:-1] / 100)
     assert set(f["policy"]) == {"clinician"}

@@ -213,7 +213,8 @@ def test_validate_frame_names_the_problem(fake_env):
 
 
 class FakeBatchSim:
-    """A TruePatientSim-like batched simulator with one clock (records what it is given)."""
+    """A TruePatientSim-like batched simulator with a clock per patient (records what it is
+    given)."""
 
     made: ClassVar[list] = []
 
@@ -221,9 +222,10 @@ class FakeBatchSim:
         self.case_ids = case_ids
         FakeBatchSim.made.append(self)
 
-    def reset(self, start_s, *, seed):
-        self.t = start_s
+    def reset(self, start_s, *, rng):
         n = len(self.case_ids)
+        self.t = np.array(start_s, dtype=float)
+        assert self.t.shape == (n,)
         self.x = np.zeros(n)
         return {**{k: np.full(n, 1.0) for k in NEXT_STATE}, "bis": np.full(n, 97.0)}
 
@@ -232,7 +234,7 @@ class FakeBatchSim:
         self.x = self.x + ppf_ml
         n = len(self.case_ids)
         return {**{k: np.full(n, 1.0) for k in NEXT_STATE}, "bis": 97.0 - self.x,
-                "rr": np.full(n, self.t)}
+                "rr": self.t.copy()}
 
 
 def test_true_patient_env_starts_at_each_case_record_time(fake_env):
@@ -246,7 +248,7 @@ def test_true_patient_env_starts_at_each_case_record_time(fake_env):
     env = BatchedAnesthesiaEnv(TruePatientDynamics(lambda c, rng: FakeBatchSim(c)), cases,
                                fake_env.encoder, fake_env.levels, batch_size=1)
     f = rollout(ConstantMl(1.0, 0.0), env, ids, env_name="true")
-    assert sorted(len(s.case_ids) for s in FakeBatchSim.made) == [1, 3]
+    assert [len(s.case_ids) for s in FakeBatchSim.made] == [4]   # one simulator, 4 clocks
     for cid in ids:
         g = f[f["caseid"] == cid].sort_values("step")
         assert g["bis"].iloc[0] == 97.0                       # the simulator's initial state

@@ -148,7 +148,7 @@ def test_stimulus_intensity_shape_and_numba_twin():
     assert s[-1] < 0.4 * np.exp(-2000 / 600) * 1.01
     out = np.empty(1)
     for ti, si in zip(t, s, strict=True):
-        _stim_now(float(ti), ev.onset_s, ev.duration_s, ev.amplitude, ev.tau_on_s,
+        _stim_now(np.full(len(out), float(ti)), ev.onset_s, ev.duration_s, ev.amplitude, ev.tau_on_s,
                   ev.tau_off_s, out)
         assert out[0] == pytest.approx(si, abs=1e-12)
     with pytest.raises(ValueError, match="time constants"):

@@ -215,7 +215,8 @@ def test_true_patient_dynamics_with_a_stand_in(parts):
             return {"bis": self.bis.copy(), "mbp": z + 80, "hr": z + 70, "bt": z + 36.5,
                     "rr": z + 12, "ppf_cp": z, "ppf_ce": z, "rftn_cp": z, "rftn_ce": z}
 
-        def reset(self, start_s, seed):
+        def reset(self, start_s, rng):
+            assert np.shape(start_s) == self.bis.shape  # one start time per patient
             return self._obs()
 
         def step(self, ppf_ml, rftn_ml):

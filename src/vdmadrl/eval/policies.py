@@ -57,7 +57,6 @@ __all__ = [
     "Policy",
     "PolicyMeta",
     "ReplayPolicy",
-    "groups_by_value",
 ]
 
 log = logging.getLogger(__name__)
@@ -331,22 +330,15 @@ class PIDPolicy:
 # ---------------------------------------------------------------------------------------------
 
 
-def groups_by_value(values: np.ndarray) -> list[np.ndarray]:
-    """Indices of equal values, one array per distinct value (in sorted value order)."""
-    values = np.asarray(values)
-    _, inv = np.unique(values, return_inverse=True)
-    return [np.flatnonzero(inv == k) for k in range(int(inv.max()) + 1)] if values.size else []
-
-
 class ClinicianAdapter:
     """The synthetic clinician with its TCI pumps as a :class:`Policy` (outputs mL).
 
     Wraps the physiology's :class:`~vdmadrl.physiology.clinician.ClinicianPolicy` (the
     rule-based clinician setting effect-site targets, plus its propofol and remifentanil
     Orchestra pumps): anything with ``reset()`` and ``act(t_s: float, bis, mbp, hr, dt_s)
-    -> (ppf_ml (n,), rftn_ml (n,))``. That object runs one clock for its cases, so the
-    adapter builds one per group of cases whose first record is at the same time (usually
-    one per case) with ``make(case_ids)``, and calls it with the monitored BIS, MAP and HR.
+    -> (ppf_ml (n,), rftn_ml (n,))``, ``t_s`` a float or each case's own time ``(n,)``. The
+    adapter builds one for the batch with ``make(case_ids)`` and calls it with each case's
+    time and the monitored BIS, MAP and HR.
 
     Args:
         make: ``make(case_ids (n,)) -> ClinicianPolicy`` for those cases, in that order
@@ -363,7 +355,7 @@ class ClinicianAdapter:
         self.make = make
         self.meta = meta or PolicyMeta("clinician")
         self.dt_s = float(dt_s)
-        self._parts: list[tuple[np.ndarray, Any]] = []
+        self._policy: Any = None
 
     @classmethod
     def from_true_patients(cls, true_patients: pd.DataFrame,
@@ -399,23 +391,17 @@ class ClinicianAdapter:
         return cls(make, meta)
 
     def reset(self, obs: Observation) -> None:
-        self._parts = []
-        for idx in groups_by_value(obs.t_s):
-            pol = self.make(obs.caseid[idx].copy())
-            pol.reset()
-            self._parts.append((idx, pol))
+        self._policy = self.make(obs.caseid.copy())
+        self._policy.reset()
 
     def act(self, obs: Observation) -> np.ndarray:
-        if not self._parts:
+        if self._policy is None:
             raise RuntimeError("ClinicianAdapter.act before reset")
         s = obs.state_raw
-        out = np.zeros((obs.batch_size, 2))
-        for idx, pol in self._parts:
-            t = float(obs.t_s[idx[0]])
-            ppf, rftn = pol.act(t, s[idx, _BIS], s[idx, STATE_INDEX["mbp"]],
-                                s[idx, STATE_INDEX["hr"]], dt_s=self.dt_s)
-            out[idx, 0], out[idx, 1] = ppf, rftn
-        return out
+        ppf, rftn = self._policy.act(np.asarray(obs.t_s, dtype=np.float64), s[:, _BIS],
+                                     s[:, STATE_INDEX["mbp"]], s[:, STATE_INDEX["hr"]],
+                                     dt_s=self.dt_s)
+        return np.column_stack([ppf, rftn])
 
 
 # ---------------------------------------------------------------------------------------------

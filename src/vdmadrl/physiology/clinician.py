@@ -206,12 +206,12 @@ class SyntheticClinician:
         self._view[name] = new
         return new
 
-    def act(self, t_s: float, bis: np.ndarray, mbp: np.ndarray, hr: np.ndarray,
+    def act(self, t_s: float | np.ndarray, bis: np.ndarray, mbp: np.ndarray, hr: np.ndarray,
             dt_s: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """Targets at time ``t_s`` given the monitored values (``(B,)`` each, NaN = none).
 
         Args:
-            t_s: time, s from casestart.
+            t_s: time, s from casestart (a float, or ``(B,)``: each case's own clock).
             bis, mbp, hr: what the monitors show now (BIS 0-100, mmHg, /min).
             dt_s: time since the previous call (for the view and the reaction timers).
 
@@ -219,7 +219,7 @@ class SyntheticClinician:
             ``(ppf_ct, rftn_ct)``, ``(B,)`` each, in ug/mL and ng/mL.
         """
         s = self.style
-        t = float(t_s)
+        t = np.asarray(t_s, dtype=np.float64)  # one clock, or (B,): each case its own
         bis_v = self._update_view("bis", bis, dt_s)
         mbp_v = self._update_view("mbp", mbp, dt_s)
         hr_v = self._update_view("hr", hr, dt_s)
@@ -312,7 +312,7 @@ class ClinicianPolicy:
         self.ppf_pump.reset()
         self.rftn_pump.reset()
 
-    def act(self, t_s: float, bis: np.ndarray, mbp: np.ndarray, hr: np.ndarray,
+    def act(self, t_s: float | np.ndarray, bis: np.ndarray, mbp: np.ndarray, hr: np.ndarray,
             dt_s: float = STEP_S) -> tuple[np.ndarray, np.ndarray]:
         """mL of propofol (20 mg/mL) and remifentanil (20 ug/mL) for ``[t_s, t_s + dt_s)``."""
         n_sub = round(dt_s / self.pump_dt_s)

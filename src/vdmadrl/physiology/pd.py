@@ -317,11 +317,12 @@ class Hemodynamics:
         return self.step_effects(x, dt_s, self.effects(cp_p0, cp_r0),
                                  self.effects(cp_p1, cp_r1), tde0, tde1)
 
-    def step_effects(self, x: np.ndarray, dt_s: float, eff0: tuple[np.ndarray, np.ndarray],
+    def step_effects(self, x: np.ndarray, dt_s: float | np.ndarray, eff0: tuple[np.ndarray, np.ndarray],
                      eff1: tuple[np.ndarray, np.ndarray], tde0: np.ndarray,
                      tde1: np.ndarray) -> np.ndarray:
         """:meth:`step` with the :meth:`effects` at both ends already computed (a caller
-        stepping repeatedly reuses the end of one step as the start of the next)."""
+        stepping repeatedly reuses the end of one step as the start of the next); ``dt_s`` a
+        float or ``(B, 1)`` (a step length per patient)."""
         d0 = self._derivative(x, eff0, tde0)
         d1 = self._derivative(x + dt_s * d0, eff1, tde1)
         return x + 0.5 * dt_s * (d0 + d1)
@@ -408,7 +409,7 @@ def opioid_blockade(ce_r: np.ndarray, c50: np.ndarray | float, gamma: float = 2.
 
 
 def body_temperature(
-    t_s: float, *, probe_on_s: np.ndarray, t_probe0: np.ndarray, t_eq: np.ndarray,
+    t_s: float | np.ndarray, *, probe_on_s: np.ndarray, t_probe0: np.ndarray, t_eq: np.ndarray,
     tau_probe_s: np.ndarray, drift_per_h: np.ndarray,
 ) -> np.ndarray:
     """Temperature probe reading, degC, ``(B,)``. **[assumption]**, calibrated to VitalDB.
@@ -428,7 +429,7 @@ def body_temperature(
     return np.where(t_s < probe_on_s, t_probe0, bt)
 
 
-def ventilator_rr(t_s: float, *, on_s: np.ndarray, off_s: np.ndarray,
+def ventilator_rr(t_s: float | np.ndarray, *, on_s: np.ndarray, off_s: np.ndarray,
                   change_s: np.ndarray, rr_set: np.ndarray) -> np.ndarray:
     """Ventilator rate setting, /min, ``(B,)``: 0 before ``on_s`` and from ``off_s``.
 
@@ -437,7 +438,8 @@ def ventilator_rr(t_s: float, *, on_s: np.ndarray, off_s: np.ndarray,
     ventilated RR is a setting of 10-14 /min with rare changes (``vitaldb.md`` §7.3).
     """
     rr_set = np.asarray(rr_set)
-    k = (np.asarray(change_s) <= t_s).sum(axis=1)
+    t = np.asarray(t_s, dtype=np.float64)
+    k = (np.asarray(change_s) <= (t[:, None] if t.ndim else t)).sum(axis=1)
     rr = rr_set[np.arange(rr_set.shape[0]), k]
     return np.where((t_s >= on_s) & (t_s < off_s), rr, 0.0)
 

@@ -255,13 +255,14 @@ def _pad_events(rows: list[list[tuple[float, ...]]]) -> StimulusEvents:
 
 @numba.njit(cache=True, nogil=True)
 def _stim_now(t, onset, dur, amp, ton, toff, out):  # pragma: no cover - compiled
-    """Numba twin of :func:`vdmadrl.physiology.pd.stimulus_intensity` at one time."""
+    """Numba twin of :func:`vdmadrl.physiology.pd.stimulus_intensity` at each case's own
+    time ``t`` ``(B,)``."""
     B, E = onset.shape
     for b in range(B):
         s = 0.0
         for e in range(E):
             a = amp[b, e]
-            tau = t - onset[b, e]
+            tau = t[b] - onset[b, e]
             if a == 0.0 or tau <= 0.0:
                 continue
             d = dur[b, e]

@@ -30,7 +30,7 @@ on the same machine.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,6 +57,7 @@ from vdmadrl.signals import STEP_S
 
 __all__ = [
     "SIGNALS_30S",
+    "RowStreams",
     "Scenario",
     "ScenarioConfig",
     "TruePatientDynamics",
@@ -83,7 +84,8 @@ class TruePatientState:
     """Mutable state of ``B`` true patients at time ``t_s``.
 
     Attributes:
-        t_s: time, s from casestart (one clock for the batch).
+        t_s: time, s from casestart: one clock for the batch (a float), or each patient's
+            own clock (``(B,)``, patients whose cases start at different times).
         x_ppf, x_rftn: ``(B, 5)`` PK states (A1, A2, A3 in mg / ug; Ce and the BIS-lagged Cd
             in ug/mL / ng/mL).
         x_hemo: ``(B, 3)`` TPR, SV*, HR* at ``t_hemo_s``.
@@ -98,15 +100,25 @@ class TruePatientState:
             hemodynamic step.
     """
 
-    t_s: float
+    t_s: float | np.ndarray
     x_ppf: np.ndarray
     x_rftn: np.ndarray
     x_hemo: np.ndarray
     c50_drift: np.ndarray
     noise: np.ndarray
     bis_raw_noise: np.ndarray
-    t_hemo_s: float
+    t_hemo_s: float | np.ndarray
     eff_hemo: tuple[np.ndarray, np.ndarray]
+
+
+def _clock(t_s: float | np.ndarray, n: int) -> float | np.ndarray:
+    """A float clock for the batch, or a ``(n,)`` float64 copy of per-patient clocks."""
+    if np.ndim(t_s) == 0:
+        return float(t_s)
+    t = np.array(t_s, dtype=np.float64)
+    if t.shape != (n,):
+        raise ValueError(f"t_s must be a float or have shape ({n},), got {t.shape}")
+    return t
 
 
 class TruePatientDynamics:
@@ -146,19 +158,22 @@ class TruePatientDynamics:
     def __len__(self) -> int:
         return len(self.cohort)
 
-    def initial_state(self, rng: np.random.Generator, t_s: float = 0.0) -> TruePatientState:
-        """Drug-free, awake, stationary patients at ``t_s`` (noise drawn stationary; the
-        hemodynamics at the fixed point of the stress effect left at ``t_s``)."""
+    def initial_state(self, rng: np.random.Generator,
+                      t_s: float | np.ndarray = 0.0) -> TruePatientState:
+        """Drug-free, awake, stationary patients at ``t_s`` (a float, or ``(B,)`` for a clock
+        per patient; noise drawn stationary; the hemodynamics at the fixed point of the
+        stress effect left at ``t_s``)."""
+        t_s = _clock(t_s, len(self))
         B = len(self)
         drift = self._p["c50p_drift_sd"] * rng.standard_normal(B)
         z = rng.standard_normal((B, 4))
         bis_raw, bis_shown = self._bis_noise.stationary((z[:, 0], z[:, 1]))
         noise = np.column_stack([bis_shown, self._noise_sd * z[:, 2:]])
-        return TruePatientState(t_s=float(t_s), x_ppf=self.sys_ppf.zeros(),
+        return TruePatientState(t_s=t_s, x_ppf=self.sys_ppf.zeros(),
                                 x_rftn=self.sys_rftn.zeros(),
                                 x_hemo=self.hemo.awake_state(self.tde_fraction(t_s)),
                                 c50_drift=drift, noise=noise, bis_raw_noise=bis_raw,
-                                t_hemo_s=float(t_s),
+                                t_hemo_s=t_s,
                                 eff_hemo=self.hemo.effects(np.zeros(B), np.zeros(B)))
 
     def _ou_coefficients(self, dt_s: float) -> tuple[np.ndarray, ...]:
@@ -172,7 +187,7 @@ class TruePatientDynamics:
             self._ou[dt_s] = hit
         return hit
 
-    def tde_fraction(self, t_s: float) -> np.ndarray:
+    def tde_fraction(self, t_s: float | np.ndarray) -> np.ndarray:
         """Remaining fraction of the pre-induction stress effect at ``t_s``, ``(B,)``."""
         return np.exp(-self._k_tde * np.maximum(t_s - self.scenario.induction_s, 0.0))
 
@@ -188,10 +203,12 @@ class TruePatientDynamics:
         state.x_ppf = self.sys_ppf.step(state.x_ppf, u_ppf_mg_s, dt_s)
         state.x_rftn = self.sys_rftn.step(state.x_rftn, u_rftn_ug_s, dt_s)
         state.t_s = state.t_s + dt_s
-        if state.t_s - state.t_hemo_s >= self.hemo_step_s - 1e-9:
+        # every patient's clock advances by the same dt_s, so they are due together
+        if np.any(state.t_s - state.t_hemo_s >= self.hemo_step_s - 1e-9):
             cp_p1 = self.sys_ppf.cp(state.x_ppf)
             cp_r1 = self.sys_rftn.cp(state.x_rftn)
             h = state.t_s - state.t_hemo_s
+            h = h[:, None] if np.ndim(h) else h  # per-patient clocks: (B, 1) against (B, 3)
             eff1 = self.hemo.effects(cp_p1, cp_r1)
             state.x_hemo = self.hemo.step_effects(
                 state.x_hemo, h, state.eff_hemo, eff1, self.tde_fraction(state.t_hemo_s),
@@ -207,9 +224,10 @@ class TruePatientDynamics:
         state.noise = np.column_stack([bis_shown, state.noise[:, 1:] * rho_n + s_n * z[:, 3:]])
         return state
 
-    def stimulus(self, t_s: float) -> np.ndarray:
-        """Stimulus intensity S(t) of every case, ``(B,)``."""
-        _stim_now(float(t_s), *self._ev, self._stim)
+    def stimulus(self, t_s: float | np.ndarray) -> np.ndarray:
+        """Stimulus intensity S(t) of every case, ``(B,)`` (``t_s`` a float or ``(B,)``)."""
+        t = np.ascontiguousarray(np.broadcast_to(np.asarray(t_s, dtype=np.float64), (len(self),)))
+        _stim_now(t, *self._ev, self._stim)
         return self._stim.copy()
 
     def observe(self, state: TruePatientState) -> dict[str, np.ndarray]:
@@ -340,6 +358,36 @@ def simulate_cases(
 # --------------------------------------------------------------------------------------
 
 
+class RowStreams:
+    """Independent random streams for groups of rows of one batch.
+
+    ``standard_normal(size)`` with ``size[0] == B`` fills each group's rows from that group's
+    own generator, exactly as a batch of those rows alone would draw them. One simulator can
+    so step patients that were simulated in separate batches (each with its own generator)
+    and give the very same numbers.
+
+    Args:
+        groups: ``(rows, generator)`` pairs; the rows of all groups partition ``range(B)``.
+    """
+
+    def __init__(self, groups: Sequence[tuple[np.ndarray, np.random.Generator]]) -> None:
+        rows = np.concatenate([np.asarray(r, dtype=np.int64) for r, _ in groups]) if groups \
+            else np.zeros(0, dtype=np.int64)
+        if not np.array_equal(np.sort(rows), np.arange(len(rows))):
+            raise ValueError("the groups' rows must partition range(B)")
+        self.groups = [(np.asarray(r, dtype=np.int64), g) for r, g in groups]
+        self.n = len(rows)
+
+    def standard_normal(self, size: int | tuple[int, ...]) -> np.ndarray:
+        shape = (size,) if np.ndim(size) == 0 else tuple(size)
+        if shape[0] != self.n:
+            raise ValueError(f"RowStreams draws {self.n} rows, asked for shape {shape}")
+        out = np.empty(shape)
+        for rows, gen in self.groups:
+            out[rows] = gen.standard_normal((len(rows), *shape[1:]))
+        return out
+
+
 class TruePatientSim:
     """Step true patients with mL doses, as the RL environment does (30-s steps).
 
@@ -388,15 +436,24 @@ class TruePatientSim:
     def __len__(self) -> int:
         return len(self.cohort)
 
-    def reset(self, start_s: float = 0.0, *, seed: int | None = None) -> dict[str, np.ndarray]:
-        """Drug-free, awake patients at ``start_s`` (s from casestart); returns the signals.
+    def reset(self, start_s: float | np.ndarray = 0.0, *, seed: int | None = None,
+              rng: np.random.Generator | RowStreams | None = None) -> dict[str, np.ndarray]:
+        """Drug-free, awake patients at ``start_s`` (s from casestart; a float, or ``(B,)``
+        for cases that start at different times: each patient then runs its own clock);
+        returns the signals.
 
         The patients start drug-free and stationary (their hemodynamics at the fixed point of
         the pre-induction stress effect left at ``start_s``), which is the case's state
         only up to its first dose. To begin an episode on a patient who has already been
         dosed, reset at 0 and :meth:`step` through the recorded doses first.
+
+        ``rng`` (a generator, or :class:`RowStreams` for one stream per group of patients)
+        replaces the generator ``seed`` would make.
         """
-        self._rng = np.random.default_rng(self._seed if seed is None else seed)
+        if rng is not None and seed is not None:
+            raise ValueError("pass seed or rng, not both")
+        self._rng = rng if rng is not None else np.random.default_rng(
+            self._seed if seed is None else seed)
         self.state = self.dynamics.initial_state(self._rng, start_s)
         self._xd_ppf = self.display_ppf.zeros()
         self._xd_rftn = self.display_rftn.zeros()

@@ -104,15 +104,20 @@ class TruePatientDynamics:
     """Dynamics from the true-patient physiology of synthetic cases.
 
     The simulators are batched: ``make_sim(case_ids, rng)`` returns an object with
-    ``reset(start_s=..., seed=...) -> dict`` and ``step(ppf_ml, rftn_ml) -> dict``, the dicts
+    ``reset(start_s=(B,) s, rng=...) -> dict`` (each patient's own start time; ``rng`` has
+    ``standard_normal``) and ``step(ppf_ml, rftn_ml) -> dict``, the dicts
     holding (B,) arrays of the 9 signals of :data:`~vdmadrl.signals.NEXT_STATE` (now, and 30 s
     later at those doses). :class:`vdmadrl.physiology.simulate.TruePatientSim` is one;
     :meth:`from_true_patients` builds them from a synthetic cohort's ``true_patients`` table.
 
     Each slot's patient starts drug-free and awake at its case's first record time
-    (:attr:`vdmadrl.sim.env.CaseTable.t0_s`; one simulator per distinct start time, as a simulator has one
-    clock), and the signals it shows then replace the dataset's first record (the
-    demographics and cumulative volumes stay).
+    (:attr:`vdmadrl.sim.env.CaseTable.t0_s`), and the signals it shows then replace the
+    dataset's first record (the demographics and cumulative volumes stay). One simulator
+    steps the whole batch, each patient on its own clock. The random streams are those of
+    one simulator per distinct start time (the form this class had first): the slots that
+    share a start time draw their noise from one generator, seeded from ``rng`` in the
+    order of the start times (:class:`~vdmadrl.physiology.simulate.RowStreams`), so
+    batching changed no number.
 
     Args:
         make_sim: the simulator factory (see above).
@@ -120,7 +125,7 @@ class TruePatientDynamics:
 
     def __init__(self, make_sim: Callable[[np.ndarray, np.random.Generator], Any]) -> None:
         self.make_sim = make_sim
-        self._groups: list[tuple[np.ndarray, Any]] = []
+        self._sim: Any = None
         self._b = 0
 
     @classmethod
@@ -155,22 +160,30 @@ class TruePatientDynamics:
         Each case's patient is drawn from the population PK/PD with sampled inter-individual
         variability on that case's covariates (age, weight, height, sex of its first record in
         ``dataset``), under a neutral stimulation scenario. It is a plausible patient with
-        those covariates, not the patient of the record. The draw for a batch is seeded by
-        ``[*seed, first case id]``, so the same arguments give the same patients.
+        those covariates, not the patient of the record. Each case's draw is seeded by
+        ``[*seed, case id]``, so a case gets the same patient whatever batch it is in.
         """
         from vdmadrl.physiology.covariates import Covariates
-        from vdmadrl.physiology.patient import true_patients
+        from vdmadrl.physiology.patient import PatientCohort, true_patients
         from vdmadrl.physiology.simulate import Scenario, TruePatientSim
 
         first = dataset.sort_values(["caseid", "step"]).groupby("caseid").first()
         base = [int(seed)] if np.isscalar(seed) else [int(x) for x in seed]
 
         def make_sim(case_ids: np.ndarray, rng: np.random.Generator) -> Any:
-            rows = first.loc[np.asarray(case_ids)]
+            ids = np.asarray(case_ids, dtype=np.int64)
+            missing = [int(c) for c in ids if int(c) not in first.index]
+            if missing:
+                raise ValueError(f"cases {missing[:5]} are not in the dataset")
+            rows = first.loc[ids]
             cov = Covariates(age=rows["age"].to_numpy(float), weight=rows["weight"].to_numpy(float),
                              height=rows["height"].to_numpy(float), sex=rows["sex"].to_numpy(float))
-            cohort = true_patients(cov, np.random.default_rng([*base, *map(int, case_ids[:1])]))
-            return TruePatientSim(cohort, Scenario.neutral(len(case_ids)), dt_s=dt_s,
+            # each case's patient from its own stream: the same whatever batch it is in
+            parts = [true_patients(cov.take([i]), np.random.default_rng([*base, int(c)]))
+                     for i, c in enumerate(ids)]
+            cohort = PatientCohort.from_frame(pd.concat([p.to_frame() for p in parts],
+                                                        ignore_index=True))
+            return TruePatientSim(cohort, Scenario.neutral(len(ids)), dt_s=dt_s,
                                   seed=int(rng.integers(2**31)))
 
         return cls(make_sim)
@@ -184,23 +197,24 @@ class TruePatientDynamics:
 
     def reset(self, case_ids: np.ndarray, initial_state: np.ndarray, t0_s: np.ndarray,
               rng: np.random.Generator) -> np.ndarray:
+        from vdmadrl.physiology.simulate import RowStreams
+
         case_ids = np.asarray(case_ids, dtype=np.int64)
         t0 = np.asarray(t0_s, dtype=np.float64)
         state = np.array(initial_state, dtype=np.float64, copy=True)
-        self._groups = []
-        for start in np.unique(t0):
-            slots = np.flatnonzero(t0 == start)
-            sim = self.make_sim(case_ids[slots], rng)
-            obs = sim.reset(start_s=float(start), seed=int(rng.integers(2**31)))
-            state[np.ix_(slots, NEXT_STATE_IN_STATE)] = self._stack(obs)
-            self._groups.append((slots, sim))
+        streams, sim_seed = [], None
+        for start in np.unique(t0):  # one stream per start time, seeded in their order
+            seed_sim = int(rng.integers(2**31))
+            seed_noise = int(rng.integers(2**31))
+            sim_seed = seed_sim if sim_seed is None else sim_seed
+            streams.append((np.flatnonzero(t0 == start), np.random.default_rng(seed_noise)))
+        self._sim = self.make_sim(case_ids, np.random.default_rng(sim_seed))
+        obs = self._sim.reset(start_s=t0, rng=RowStreams(streams))
+        state[:, NEXT_STATE_IN_STATE] = self._stack(obs)
         self._b = len(case_ids)
         return state
 
     def step(self, state_raw: np.ndarray, doses_ml: np.ndarray) -> np.ndarray:
-        if self._b != len(state_raw) or not self._groups:
+        if self._b != len(state_raw) or self._sim is None:
             raise RuntimeError("TruePatientDynamics.step before reset")
-        out = np.empty((len(state_raw), len(NEXT_STATE)))
-        for slots, sim in self._groups:
-            out[slots] = self._stack(sim.step(doses_ml[slots, 0], doses_ml[slots, 1]))
-        return out
+        return self._stack(self._sim.step(doses_ml[:, 0], doses_ml[:, 1]))
