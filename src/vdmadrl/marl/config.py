@@ -210,7 +210,8 @@ class TrainEnvConfig:
     """Online episodes run in: ``"model"`` (the fitted patient model, the paper),
     ``"physiology"`` (the physiology engine on virtual patients drawn from the population
     priors, with surgical stimulation and monitor noise, never a test case's true patient:
-    domain randomization) or ``"mixed"`` (each round in one or the other)."""
+    domain randomization, :mod:`vdmadrl.sim.randomized`) or ``"mixed"`` (each round in one
+    or the other). Offline runs ignore it: their data are the record."""
     physiology_fraction: float = 0.5
     """``"mixed"``: the probability that a round of episodes runs in the physiology engine."""
     ensemble: int = 1

@@ -40,13 +40,26 @@ def run_levels(sim: Any, train: pd.DataFrame, config: Any) -> ActionLevels:
 
 
 def train_dynamics(sim: Any, train: pd.DataFrame, config: Any, *, seed: int) -> Any:
-    """The dynamics of the online training env (a :class:`~vdmadrl.sim.dynamics.Dynamics`)."""
+    """The dynamics of the online training env (a :class:`~vdmadrl.sim.dynamics.Dynamics`).
+
+    ``config.env.source``: ``"model"`` the simulator's model; ``"physiology"`` fresh virtual
+    patients of the physiology engine on the training cases' covariates at every reset
+    (:class:`~vdmadrl.sim.randomized.RandomizedPatientDynamics`, seeded by ``seed``, the run
+    seed); ``"mixed"`` one or the other per reset
+    (:class:`~vdmadrl.sim.randomized.MixedDynamics`, ``physiology_fraction``).
+    """
     env = config.env
-    if env.source != "model":
-        raise NotImplementedError(f"source={env.source!r} is not implemented yet")
     if env.ensemble > 1 or env.residual_noise:
         raise NotImplementedError("ensemble / residual_noise are not implemented yet")
-    return sim.dynamics()
+    if env.source == "model":
+        return sim.dynamics()
+    from vdmadrl.sim.randomized import MixedDynamics, RandomizedPatientDynamics
+
+    physiology = RandomizedPatientDynamics.from_dataset(train, seed=seed)
+    if env.source == "physiology":
+        return physiology
+    return MixedDynamics(sim.dynamics(), physiology,
+                         physiology_fraction=env.physiology_fraction, seed=seed)
 
 
 def train_reward(config: Any) -> RewardFn:
@@ -81,7 +94,7 @@ def training_env(sim: Any, train: pd.DataFrame, config: Any, *, batch_size: int,
 
 def training_transitions(sim: Any, train: pd.DataFrame, config: Any) -> Transitions:
     """The offline transitions of a run: the recorded cases with the run's levels, reward and
-    agent inputs."""
+    agent inputs. ``config.env.source`` does not apply: the offline data are the record."""
     if config.env.action_change_penalty > 0:
         raise NotImplementedError("action_change_penalty is not implemented yet")
     if config.inputs.features or config.inputs.stack > 1:
