@@ -24,6 +24,7 @@ from typing import Any
 
 import pandas as pd
 
+from vdmadrl.sim.inputs import AgentInputs, InputsEnv, with_logged_inputs
 from vdmadrl.sim.reward import RewardFn, get_reward
 from vdmadrl.sim.spaces import ActionLevels, Transitions, transitions_from_dataset
 
@@ -62,8 +63,9 @@ def wrap_env(env: Any, config: Any) -> Any:
         raise NotImplementedError("mopo_lambda / morel_threshold are not implemented yet")
     if e.action_change_penalty > 0:
         raise NotImplementedError("action_change_penalty is not implemented yet")
-    if config.inputs.features or config.inputs.stack > 1:
-        raise NotImplementedError("agent inputs are not implemented yet")
+    inputs = AgentInputs.from_config(config.inputs)
+    if not inputs.is_identity:  # the agents' extra inputs (sim/inputs.py), outermost
+        env = InputsEnv(env, inputs)
     return env
 
 
@@ -84,8 +86,7 @@ def training_transitions(sim: Any, train: pd.DataFrame, config: Any) -> Transiti
     agent inputs."""
     if config.env.action_change_penalty > 0:
         raise NotImplementedError("action_change_penalty is not implemented yet")
-    if config.inputs.features or config.inputs.stack > 1:
-        raise NotImplementedError("agent inputs are not implemented yet")
-    return transitions_from_dataset(train, sim.encoder, run_levels(sim, train, config),
-                                    train_reward(config))
+    tr = transitions_from_dataset(train, sim.encoder, run_levels(sim, train, config),
+                                  train_reward(config))
+    return with_logged_inputs(tr, train, sim.encoder, AgentInputs.from_config(config.inputs))
 
