@@ -318,7 +318,7 @@ def logged_observations(df: pd.DataFrame, encoder: StateEncoder, inputs: AgentIn
     seg = p.segment
     starts = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]])
     lengths = np.diff(np.r_[starts, n])
-    n_seg, t_max = len(starts), int(lengths.max())
+    t_max = int(lengths.max())
     elapsed = p.step[starts] - first_step.loc[p.caseid[starts]].to_numpy(np.int64)
     enc_state = encoder.transform(p.state)
     enc_next = encoder.transform(p.next_state)
