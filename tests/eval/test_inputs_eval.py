@@ -53,27 +53,43 @@ def test_from_run_reads_the_inputs_of_config_json(inputs_run):
         GreedyAgentPolicy(pol.learner, pol.meta, inputs=AgentInputs(("time",)))
 
 
+class _Spy:
+    """A learner that records the observations it is asked to act on."""
+
+    def __init__(self, learner) -> None:
+        self.learner, self.state_dim, self.seen = learner, learner.state_dim, []
+
+    def greedy_actions(self, state, last_actions):
+        self.seen.append(state.numpy().copy())
+        return self.learner.greedy_actions(state, last_actions)
+
+
 def test_rollout_gives_the_agents_the_training_observation(inputs_run):
-    """The evaluation rollout (2 cases of different lengths in one batch, so one freezes) takes
-    exactly the actions the learner takes greedily on the observations of the training env
-    wrapper, driven in the same dynamics step by step."""
+    """The evaluation rollout (2 cases of different lengths in one batch, so one freezes)
+    hands the learner, bit for bit, the observations of the training env wrapper driven with
+    the same actions in the same dynamics, and so takes the same actions."""
     run, df, sim = inputs_run
-    pol = GreedyAgentPolicy.from_run(run)
+    loaded = GreedyAgentPolicy.from_run(run)
+    spy = _Spy(loaded.learner)
+    pol = GreedyAgentPolicy(spy, loaded.meta, inputs=loaded.inputs)
     cases = CaseTable.from_dataset(df, split="test")
-    ids = cases.caseid[:2]
+    j = int(np.flatnonzero(cases.n_steps != cases.n_steps[0])[0])
+    ids = cases.caseid[[0, j]]
     env = BatchedAnesthesiaEnv(FakeDynamics(), cases, sim.encoder, sim.levels, batch_size=1)
     frame = rollout(pol, env, ids, batch_size=2)
 
     ref = InputsEnv(env.with_batch_size(2), AgentInputs.from_config(INPUTS))
     obs = ref.reset(ids)
     actions = []
-    while ref.env.active.any():
+    for t in range(int(cases.n_steps[[0, j]].max())):
         live = ref.env.active.copy()
+        np.testing.assert_array_equal(spy.seen[t][live], obs[live])
         with torch.no_grad():
-            a = pol.learner.greedy_actions(torch.from_numpy(obs),
-                                           torch.from_numpy(ref.last_actions)).numpy()
-        actions.append(np.where(live[:, None], a, -1))
+            a = loaded.learner.greedy_actions(torch.from_numpy(obs),
+                                              torch.from_numpy(ref.last_actions)).numpy()
+        actions.append(a)
         obs = ref.step(a)[0]
+    assert len(spy.seen) == len(actions)
     actions = np.array(actions)                                    # (T, 2, 2)
     for i, c in enumerate(ids):
         g = frame[frame["caseid"] == c].sort_values("step").iloc[:-1]

@@ -147,15 +147,26 @@ class GreedyAgentPolicy:
             ``greedy_actions(state (B, S) tensor, last_actions (B, N) tensor) -> (B, N)``).
         meta: its labels.
 
+        inputs: the run's extra agent inputs (a :class:`~vdmadrl.sim.inputs.AgentInputs`;
+            None: the encoded state alone, the paper's agents). The policy keeps their running
+            state: reset at :meth:`reset` from ``obs.state_raw``, advanced at every
+            :meth:`act` for the slots that stepped, so the agents see what they were trained on.
+
     The agents' "previous action" input is the env's (``obs.last_actions``), which starts at
     :data:`~vdmadrl.sim.spaces.NO_PREVIOUS_ACTION` as in training.
     """
 
     output: Literal["levels", "ml"] = "levels"
 
-    def __init__(self, learner: Any, meta: PolicyMeta) -> None:
+    def __init__(self, learner: Any, meta: PolicyMeta, *, inputs: Any = None) -> None:
         self.learner = learner
         self.meta = meta
+        self.inputs = None if inputs is None or inputs.is_identity else inputs
+        want = getattr(learner, "state_dim", None)
+        if self.inputs is not None and want is not None and self.inputs.dim() != want:
+            raise ValueError(f"inputs give {self.inputs.dim()} numbers per observation but the "
+                             f"learner's state_dim is {want}")
+        self._obs: np.ndarray | None = None
 
     @classmethod
     def from_run(cls, run_dir: str | Path, *, name: str | None = None) -> GreedyAgentPolicy:
@@ -176,18 +187,43 @@ class GreedyAgentPolicy:
         if inputs.exists():  # a run of a grid is labelled by its replicate, not its child seed
             seed = int(json.loads(inputs.read_text()).get("replicate", seed))
         meta = PolicyMeta(name or f"{mixer}/{mode}/seed{seed}", mixer=mixer, mode=mode, seed=seed)
-        return cls(Learner.load(model), meta)
+        return cls(Learner.load(model), meta, inputs=_run_inputs(cfg))
 
     def reset(self, obs: Observation) -> None:
-        pass
+        if self.inputs is not None:
+            self._obs = self.inputs.reset(obs.state_raw, obs.state)
+            self._step, self._active = obs.step.copy(), obs.active.copy()
 
     def act(self, obs: Observation) -> np.ndarray:
         import torch
 
+        state = obs.state
+        if self.inputs is not None:
+            if self._obs is None or len(self._obs) != obs.batch_size:
+                raise RuntimeError("GreedyAgentPolicy.act before reset")
+            # a slot moved on when it was active at the previous observation and time passed
+            stepped = self._active & (obs.step != self._step)
+            if stepped.any():
+                self._obs = self.inputs.observe(obs.state_raw, obs.state, stepped)
+            self._step, self._active = obs.step.copy(), obs.active.copy()
+            state = self._obs
         with torch.no_grad():
-            a = self.learner.greedy_actions(torch.from_numpy(np.asarray(obs.state, np.float32)),
+            a = self.learner.greedy_actions(torch.from_numpy(np.asarray(state, np.float32)),
                                             torch.from_numpy(np.asarray(obs.last_actions, np.int64)))
         return np.asarray(a.cpu().numpy(), dtype=np.int64)
+
+
+def _run_inputs(cfg: dict[str, Any]) -> Any:
+    """The :class:`~vdmadrl.sim.inputs.AgentInputs` of a run's ``config.json`` (None when it
+    has none or they are the paper's: the encoded state alone)."""
+    from vdmadrl.marl.config import InputsConfig, config_from_dict
+    from vdmadrl.sim.inputs import AgentInputs
+
+    if not cfg.get("inputs"):
+        return None
+    inputs = AgentInputs.from_config(config_from_dict(InputsConfig, cfg["inputs"],
+                                                      _where="inputs"))
+    return None if inputs.is_identity else inputs
 
 
 # ---------------------------------------------------------------------------------------------

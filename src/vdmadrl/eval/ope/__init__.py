@@ -12,7 +12,9 @@ share the learned patient model's errors:
   2000) with a fitted behaviour model (:class:`BehaviourModel`) and its effective sample
   size (Kish 1965; :func:`effective_sample_size`).
 * :func:`as_target_policy`: a :class:`~vdmadrl.eval.policies.GreedyAgentPolicy`, a
-  :class:`~vdmadrl.marl.learner.Learner` or a plain function as ``pi``.
+  :class:`~vdmadrl.marl.learner.Learner` or a plain function as ``pi``;
+  :func:`on_own_observations`: a run trained with extra agent inputs
+  (:mod:`vdmadrl.sim.inputs`) acting on its own observations of the logged rows.
 
 Modules: :mod:`~vdmadrl.eval.ope.logged` (the data check, the target-policy adapter,
 :func:`joint_index`), :mod:`~vdmadrl.eval.ope.fitted_q` (FQE),
@@ -92,7 +94,13 @@ from vdmadrl.eval.ope.behaviour import BehaviourModel, fit_behaviour_model
 from vdmadrl.eval.ope.estimates import OPE_COLUMNS, ope_estimates
 from vdmadrl.eval.ope.fitted_q import FQEResult, TreePartition, fit_tree_partition, fqe, fqe_tabular
 from vdmadrl.eval.ope.importance import WISResult, effective_sample_size, wis
-from vdmadrl.eval.ope.logged import Horizon, TargetPolicy, as_target_policy, joint_index
+from vdmadrl.eval.ope.logged import (
+    Horizon,
+    TargetPolicy,
+    as_target_policy,
+    joint_index,
+    on_own_observations,
+)
 
 __all__ = [
     "OPE_COLUMNS",
@@ -109,6 +117,7 @@ __all__ = [
     "fqe",
     "fqe_tabular",
     "joint_index",
+    "on_own_observations",
     "ope_estimates",
     "wis",
 ]

@@ -41,7 +41,7 @@ import pandas as pd
 from vdmadrl.eval.ope.behaviour import BehaviourModel
 from vdmadrl.eval.ope.fitted_q import fit_tree_partition, fqe
 from vdmadrl.eval.ope.importance import wis
-from vdmadrl.eval.ope.logged import _logged, as_target_policy, joint_index
+from vdmadrl.eval.ope.logged import _logged, as_target_policy, joint_index, on_own_observations
 
 __all__ = ["BEHAVIOUR_POLICY", "OPE_COLUMNS", "ope_estimates"]
 
@@ -104,9 +104,24 @@ def _policy_labels(policy: Any) -> dict[str, Any]:
             "mixer": meta.mixer, "mode": meta.mode, "seed": int(meta.seed)}
 
 
+def _target_on(policy: Any, frame: pd.DataFrame, encoder: Any, test: Any) -> Any:
+    """``policy`` as a target policy on the logged test transitions ``test`` of ``frame``: a
+    run with extra agent inputs (``policy.inputs``) acts on its own observations of the logged
+    rows, built as offline training builds them
+    (:func:`~vdmadrl.sim.inputs.logged_observations`)."""
+    inputs = getattr(policy, "inputs", None)
+    if inputs is None or inputs.is_identity:
+        return as_target_policy(policy)
+    from vdmadrl.sim.inputs import with_logged_inputs
+
+    own = with_logged_inputs(test, frame, encoder, inputs, split="test")
+    return on_own_observations(policy, test, own.state, own.next_state)
+
+
 def _department_rows(train: Any, test: Any, n_levels: int, policies: Sequence[Any], *,
                      random_state: int, n_trees: int, min_samples_leaf: int, floor: float,
-                     progress: Callable[[int, int], None] | None, done: int, total: int
+                     progress: Callable[[int, int], None] | None, done: int, total: int,
+                     target: Callable[[Any], Any] = as_target_policy
                      ) -> list[dict[str, Any]]:
     bm = BehaviourModel(n_levels, floor=floor).fit(train.state, train.last_actions,
                                                    train.actions)
@@ -140,7 +155,7 @@ def _department_rows(train: Any, test: Any, n_levels: int, policies: Sequence[An
     for policy in policies:
         t0 = time.perf_counter()
         rows.append({**_policy_labels(policy), **common,
-                     **estimate(as_target_policy(policy), mu)})
+                     **estimate(target(policy), mu)})
         log.info("OPE of %s: %.2f s", policy.meta.name, time.perf_counter() - t0)
         done += 1
         if progress is not None:
@@ -162,7 +177,10 @@ def ope_estimates(dataset: pd.DataFrame, sim: Any, policies: Sequence[Any], *, s
         policies: trained policies with ``meta`` (a
             :class:`~vdmadrl.eval.policies.PolicyMeta`) that
             :func:`~vdmadrl.eval.ope.logged.as_target_policy` accepts
-            (:class:`~vdmadrl.eval.policies.GreedyAgentPolicy`).
+            (:class:`~vdmadrl.eval.policies.GreedyAgentPolicy`). A run trained with extra
+            agent inputs (its ``inputs``) acts on its own observations of the logged rows
+            (:func:`~vdmadrl.eval.ope.logged.on_own_observations`); the behaviour model and
+            the FQE partition stay on the logged encoded state, shared by every policy.
         seed: the forest's seed is ``child_seed(seed, "ope/fqe")``; the behaviour model is
             deterministic.
         n_trees, min_samples_leaf: FQE's extra-trees averager. The default 100 trees: on
@@ -202,5 +220,6 @@ def ope_estimates(dataset: pd.DataFrame, sim: Any, policies: Sequence[Any], *, s
         rows += [{"department": dep, **r} for r in _department_rows(
             train, test, sim.levels.n_levels, policies, random_state=random_state,
             n_trees=n_trees, min_samples_leaf=min_samples_leaf, floor=floor,
-            progress=progress, done=i * len(policies), total=len(departments) * len(policies))]
+            progress=progress, done=i * len(policies), total=len(departments) * len(policies),
+            target=lambda pol, d=d, test=test: _target_on(pol, d, sim.encoder, test))]
     return pd.DataFrame(rows, columns=list(OPE_COLUMNS))

@@ -9,13 +9,16 @@ shared by :mod:`~vdmadrl.eval.ope.fitted_q` and :mod:`~vdmadrl.eval.ope.importan
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-__all__ = ["Horizon", "TargetPolicy", "as_target_policy", "joint_index"]
+__all__ = ["Horizon", "TargetPolicy", "as_target_policy", "joint_index", "on_own_observations"]
+
+log = logging.getLogger(__name__)
 
 TargetPolicy = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``pi(state (N, S) float32, last_actions (N, n_agents) int64) -> (N, n_agents) int64``."""
@@ -153,6 +156,61 @@ def as_target_policy(obj: Any, *, batch_size: int = 65_536) -> TargetPolicy:
 
     policy._is_target_policy = True  # type: ignore[attr-defined]
     return policy
+
+
+def on_own_observations(policy: Any, transitions: Any, state_obs: np.ndarray,
+                        next_state_obs: np.ndarray) -> TargetPolicy:
+    """A target policy over the logged rows that acts on its **own** observation of each row.
+
+    A run trained with extra agent inputs (:mod:`vdmadrl.sim.inputs`) sees more than the
+    logged encoded state: its observation of row i is ``state_obs[i]`` (and of that row's
+    ``s'``, ``next_state_obs[i]``), built from the recorded case as offline training builds it
+    (:func:`~vdmadrl.sim.inputs.logged_observations`). The estimators call ``pi(state,
+    last_actions)`` on the logged states (``s`` with ``l``, ``s'`` with ``a``); this policy
+    looks each ``(state row, previous levels)`` up by its exact bytes, as
+    :class:`~vdmadrl.eval.ope.estimates._LoggedDoses` does, and hands ``policy`` the
+    observation. The logged ``s'`` of a row and ``s`` of the next row are one record with one
+    observation. A row that was not logged raises ``ValueError``.
+
+    Args:
+        policy: anything :func:`as_target_policy` accepts, acting on the observations.
+        transitions: the logged transitions (``state``, ``last_actions``, ``next_state``,
+            ``actions``), the estimators' data.
+        state_obs, next_state_obs: (N, D) the policy's observations of ``s`` and ``s'``.
+    """
+    pi = _target(policy)
+    state = np.asarray(transitions.state, np.float32)
+    n = len(state)
+    state_obs = np.asarray(state_obs, np.float32)
+    next_state_obs = np.asarray(next_state_obs, np.float32)
+    if state_obs.ndim != 2 or len(state_obs) != n or next_state_obs.shape != state_obs.shape:
+        raise ValueError(f"state_obs and next_state_obs must be (N, D) with N = {n}, got "
+                         f"{state_obs.shape} and {next_state_obs.shape}")
+    rows = np.vstack([state, np.asarray(transitions.next_state, np.float32)])
+    last = np.vstack([np.asarray(transitions.last_actions, np.int64),
+                      np.asarray(transitions.actions, np.int64)])
+    obs = np.vstack([state_obs, next_state_obs])
+    table: dict[bytes, int] = {}
+    ambiguous = 0
+    for i in range(len(rows)):
+        j = table.setdefault(rows[i].tobytes() + last[i].tobytes(), i)
+        ambiguous += int(j != i and not np.array_equal(obs[j], obs[i]))
+    if ambiguous:
+        log.warning("%d logged rows repeat an earlier (state, previous levels) with another "
+                    "observation; the policy sees the first one's", ambiguous)
+
+    def own(state: np.ndarray, last_actions: np.ndarray) -> np.ndarray:
+        s = np.asarray(state, np.float32)
+        la = np.asarray(last_actions, np.int64)
+        idx = np.fromiter((table.get(s[i].tobytes() + la[i].tobytes(), -1)
+                           for i in range(len(s))), np.int64, len(s))
+        if (idx < 0).any():
+            raise ValueError(f"{int((idx < 0).sum())} queried states were not logged: a policy "
+                             "with its own inputs can only act on the logged rows")
+        return pi(obs[idx], la)
+
+    own._is_target_policy = True  # type: ignore[attr-defined]
+    return own
 
 
 def _target(policy: Any) -> TargetPolicy:
