@@ -260,3 +260,24 @@ def test_default_config_is_the_paper_bit_for_bit():
     base = BatchedAnesthesiaEnv(ReplayDynamics(df), CaseTable.from_dataset(df), enc, LEVELS,
                                 batch_size=2)
     assert wrap_env(base, TrainConfig()) is base
+
+
+def test_online_training_runs_in_the_wrapped_env(tmp_path):
+    """Two rounds of Algorithm 1 in the wrapped env: the learner takes the wrapper's width as
+    its state_dim (agents and mixer) and the replay buffer holds (2 * 17)-wide observations."""
+    pytest.importorskip("torch")
+    from vdmadrl.marl.config import LearnerConfig, OnlineConfig
+    from vdmadrl.marl.learner import Learner
+    from vdmadrl.marl.train import MODEL_FILE, run_training
+
+    df = _level_dataset()
+    enc = fit_state_encoder(df, split=None)
+    cfg = TrainConfig(mode="online", tensorboard=False,
+                      inputs=InputsConfig(features=("bis_error", "bis_error_integral"), stack=2),
+                      learner=LearnerConfig(mixer="qmix", agent_hidden=(8,)),
+                      online=OnlineConfig(batch_size=8, updates_per_case=1, learning_starts=8))
+    cases = CaseTable.from_dataset(df)
+    env = wrap_env(BatchedAnesthesiaEnv(ReplayDynamics(df), cases, enc, LEVELS, batch_size=2),
+                   cfg)
+    run_training(cfg, tmp_path, env=env, case_ids=cases.caseid)
+    assert Learner.load(tmp_path / MODEL_FILE).state_dim == 34

@@ -182,7 +182,8 @@ class InputsConfig:
     """
 
     features: tuple[str, ...] = ()
-    """Any of :data:`AGENT_INPUTS`, appended in this order to the encoded state."""
+    """Any of :data:`AGENT_INPUTS`, appended in this order to the encoded state (definitions
+    and scales: :mod:`vdmadrl.sim.inputs`)."""
     stack: int = 1
     """Observations (state plus features) of the last ``stack`` steps, concatenated (1: the
     current one only); steps before the case's first record repeat the first."""
