@@ -8,7 +8,6 @@ from types import SimpleNamespace
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import hand_frame
 
 from vdmadrl.marl.config import AGENT_INPUTS, InputsConfig, TrainConfig
 from vdmadrl.marl.online import BatchedEnv
@@ -232,12 +231,12 @@ def test_offline_observations_equal_the_wrapper_replaying_the_record():
         np.testing.assert_array_equal(trunc, tr.truncated[rows])
 
 
-def test_a_gap_restarts_the_running_inputs_but_not_the_clock():
+def test_a_gap_restarts_the_running_inputs_but_not_the_clock(hand_df):
     """hand_frame's case 7 has steps 0, 1, 2, 4, 5 with BIS 90, 80, 70, 60, 50: the runs are
     pairs (0, 1), (1, 2) and (4, 5). At step 4 the integral starts again (0.05 * e = 0.05 *
     0.2 = 0.01), the slope is 0, and the time is 4 steps = 2 min = 1/30 h; its next state
     (step 5, BIS 50, e = 0) keeps the integral at 0.01 and has slope -0.2."""
-    df = hand_frame()
+    df = hand_df
     enc = fit_state_encoder(df, split=None)
     obs, nxt, caseid, step = logged_observations(df, enc, AgentInputs(AGENT_INPUTS), split="train")
     assert caseid.tolist() == [7, 7, 7] and step.tolist() == [0, 1, 4]
