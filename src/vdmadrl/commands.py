@@ -14,7 +14,7 @@ __all__ = ["evaluate_runs", "train_run"]
 
 def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: str, mode: str,
               seed: int, config=None, batch_cases: int = 16, resume: bool = False,
-              replicate: int | None = None,
+              replicate: int | None = None, variant: str = "",
               progress: Callable[[int, int, dict], None] | None = None):
     """`vdmadrl train`: one mixer, one mode, one seed, on a dataset and a fitted simulator.
 
@@ -35,6 +35,8 @@ def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: 
         resume: continue an interrupted run.
         replicate: the run's replicate label in a grid (``reproduce``'s ``seeds``); the
             evaluation labels the run with it (default: ``seed``).
+        variant: the run's variant in an ablation grid (``reproduce``'s ``variants``); the
+            evaluation labels it ``"<variant>:<mixer>/<mode>/seed<k>"``.
         progress: ``progress(done, total, info)``.
     """
     import numpy as np
@@ -64,7 +66,7 @@ def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: 
                               n_actions=run_levels(sim, train, cfg).n_levels,
                               resume=resume, progress=progress)
     inputs = {"data": str(data), "sim": str(sim_dir),
-              "replicate": int(seed if replicate is None else replicate)}
+              "replicate": int(seed if replicate is None else replicate), "variant": variant}
     write_json(out / "inputs.json", inputs)
     return result
 
@@ -72,7 +74,7 @@ def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: 
 def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str | Path],
                   out: str | Path, *,
                   true_patients: str | Path | Sequence[str | Path] | None = None,
-                  extra_test: Sequence[str | Path] = (), seed: int = 0,
+                  extra_test: Sequence[str | Path] = (), seed: int = 0, ope: bool = True,
                   progress: Callable[[int, int], None] | None = None) -> dict[str, Path]:
     """`vdmadrl evaluate`: every trained run, PID (continuous, and on the agents' levels), the
     synthetic clinician and human experience on the test cases, in the learned model and on a
@@ -93,6 +95,8 @@ def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str 
             their cases count as test cases; nothing was trained on them).
         seed: the evaluation's seed: the true patients' monitor noise and, for real data,
             the population patients.
+        ope: run the off-policy evaluation; False writes an ``ope.csv`` without rows (an
+            ablation of hundreds of runs on synthetic data has the true patients instead).
 
     Writes ``out/rollouts.parquet`` (the tidy frame), ``out/case_metrics.csv`` and
     ``out/ope.csv``: off-policy estimates of every run on the logged test cases
@@ -105,7 +109,7 @@ def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str 
 
     from vdmadrl.data.dataset import load_dataset
     from vdmadrl.eval.metrics import case_metrics
-    from vdmadrl.eval.ope import ope_estimates
+    from vdmadrl.eval.ope import OPE_COLUMNS, ope_estimates
     from vdmadrl.eval.policies import ClinicianAdapter, GreedyAgentPolicy, PIDConfig, PIDPolicy
     from vdmadrl.eval.rollout import evaluate_policies
     from vdmadrl.sim.dynamics import TruePatientDynamics
@@ -154,5 +158,6 @@ def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str 
         cm.to_csv(tmp, index=False)
     ope_path = out / "ope.csv"
     with atomic_path(ope_path) as tmp:
-        ope_estimates(df, sim, agents, seed=seed).to_csv(tmp, index=False)
+        (ope_estimates(df, sim, agents, seed=seed) if ope
+         else pd.DataFrame(columns=list(OPE_COLUMNS))).to_csv(tmp, index=False)
     return {"rollouts": frame_path, "case_metrics": cm_path, "ope": ope_path}

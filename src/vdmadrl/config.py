@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import types
 import typing
 from collections.abc import Sequence
@@ -54,6 +55,13 @@ class ReproduceConfig:
         n_levels: action levels per drug (including 0).
         mixers, modes, seeds: the training grid (7 x 2 x seeds runs per department).
         train: the training settings of every run (mixer, mode and seed filled in).
+        variants: the ablation grid (the ``robust`` preset): variant name -> ``{"set":
+            [...], "modes": [...]}``, ``set`` holding :func:`override` settings of ``train``
+            (``"inputs.stack=4"``) and ``modes`` the modes it applies to (default: all of
+            ``modes``). Every variant trains the ``mixers x modes x seeds`` grid with the same
+            child seeds as the others (paired across variants) and is evaluated on the same
+            patients. Empty (the default): one grid with ``train``, the paper's protocol.
+        ope: also run the off-policy evaluation (FQE/WIS) of every run.
         batch_cases: cases run in parallel in online training (1 = Algorithm 1 exactly).
         executor: ``"process"`` (a local process pool) or ``"ray"``.
         jobs: worker processes (``None``: one per core).
@@ -75,6 +83,8 @@ class ReproduceConfig:
     modes: tuple[str, ...] = ("online", "offline")
     seeds: tuple[int, ...] = (0,)
     train: TrainConfig = field(default_factory=TrainConfig)
+    variants: dict[str, dict[str, Any]] = field(default_factory=dict)
+    ope: bool = True
     batch_cases: int = 16
     executor: str = "process"
     jobs: int | None = None
@@ -109,6 +119,33 @@ class ReproduceConfig:
             raise ValueError(f"jobs must be >= 1 or None, got {self.jobs!r}")
         if any(s < 0 for s in self.seeds):
             raise ValueError(f"seeds must be >= 0, got {self.seeds!r}")
+        self.variant_grid()  # every variant's settings must apply
+
+    def variant_grid(self) -> list[tuple[str, TrainConfig, tuple[str, ...]]]:
+        """``(name, train config, modes)`` of every variant; ``[("", train, modes)]`` without
+        variants (the plain grid)."""
+        if not self.variants:
+            return [("", self.train, tuple(self.modes))]
+        grid = []
+        for name, spec in self.variants.items():
+            if not re.fullmatch(r"[a-z0-9_]+", name):
+                raise ValueError(f"variant name {name!r}: use lowercase letters, digits and _")
+            if not isinstance(spec, dict) or set(spec) - {"set", "modes"}:
+                raise ValueError(f"variant {name!r}: expected {{'set': [...], 'modes': [...]}}, "
+                                 f"got {spec!r}")
+            sets = spec.get("set", [])
+            if isinstance(sets, str) or not all(isinstance(x, str) for x in sets):
+                raise ValueError(f"variant {name!r}: 'set' must be a list of PATH=VALUE strings")
+            modes = tuple(m for m in spec.get("modes", self.modes) if m in self.modes)
+            bad = sorted(set(spec.get("modes", ())) - {"online", "offline"})
+            if bad:
+                raise ValueError(f"variant {name!r}: unknown modes {bad}")
+            try:
+                train = override(self.train, sets)
+            except ValueError as exc:
+                raise ValueError(f"variant {name!r}: {exc}") from None
+            grid.append((name, train, modes))
+        return grid
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -110,7 +110,7 @@ def simulator_stage(data: Path, out: Path, *, model: str, params: dict | None, n
 
 
 def train_stage(data: Path, sim_dir: Path, out: Path, *, mixer: str, mode: str, seed: int,
-                replicate: int, config, batch_cases: int) -> dict:
+                replicate: int, config, batch_cases: int, variant: str = "") -> dict:
     """One training run (`vdmadrl train`) from scratch; a stale folder of other settings is
     removed first."""
     from vdmadrl.commands import train_run
@@ -118,19 +118,19 @@ def train_stage(data: Path, sim_dir: Path, out: Path, *, mixer: str, mode: str, 
     if out.exists():
         shutil.rmtree(out)
     res = train_run(data, sim_dir, out, mixer=mixer, mode=mode, seed=seed, config=config,
-                    batch_cases=batch_cases, replicate=replicate)
+                    batch_cases=batch_cases, replicate=replicate, variant=variant)
     return {"n_updates": int(res.n_updates), "env_steps": int(res.env_steps), "out": str(out)}
 
 
 def evaluate_stage(data: Path, sim_dir: Path, out: Path, *, run_dirs: Sequence[Path],
                    true_patients: Sequence[Path], seed: int, extra_test: Sequence[Path] = (),
-                   progress: Progress | None = None) -> dict:
+                   ope: bool = True, progress: Progress | None = None) -> dict:
     """`vdmadrl evaluate` of one department's runs (rollouts and per-case metrics), on the test
     split plus the extra evaluation patients (``extra_test``) when there are any."""
     from vdmadrl.commands import evaluate_runs
 
     evaluate_runs(data, sim_dir, run_dirs, out, true_patients=list(true_patients) or None,
-                  extra_test=extra_test, seed=seed, progress=progress)
+                  extra_test=extra_test, seed=seed, ope=ope, progress=progress)
     return {}
 
 
@@ -276,20 +276,43 @@ def _eval_cohort(runner: StageRunner, config, plan: SeedPlan, out: Path,
     return data, tp
 
 
-def _train_stages(config, plan: SeedPlan, out: Path, d: _Department) -> list[Stage]:
-    """Every mixer x mode x replicate run of one department."""
+def _train_stages(config, plan: SeedPlan, out: Path, d: _Department) -> dict[str, list[Stage]]:
+    """Every mixer x mode x replicate run of one department, per variant (``""``: the plain
+    grid). A run's seed is that of its mixer, mode and replicate in every variant, so the
+    variants are paired."""
+    stages: dict[str, list[Stage]] = {}
+    for variant, train, modes in config.variant_grid():
+        base = out / "runs" / d.name / variant if variant else out / "runs" / d.name
+        tag = f"{d.name}-{variant}" if variant else d.name
+        stages[variant] = [Stage(
+            f"train-{tag}-{mixer}-{mode}-s{rep}", train_stage,
+            {"data": d.data, "sim_dir": d.sim, "out": base / f"{mixer}-{mode}-s{rep}",
+             "mixer": mixer, "mode": mode,
+             "seed": plan.seed(f"train/{d.name}/{mixer}/{mode}/{rep}"),
+             "replicate": int(rep), "config": train, "batch_cases": config.batch_cases,
+             **({"variant": variant} if variant else {})},
+            [base / f"{mixer}-{mode}-s{rep}" / "model.pt"], after=[f"simulator-{d.name}"])
+            for mixer in config.mixers for mode in modes for rep in config.seeds]
+    return stages
+
+
+def _evaluate_stages(config, plan: SeedPlan, d: _Department,
+                     train: dict[str, list[Stage]]) -> list[Stage]:
+    """One evaluation per department and variant (the references run in each, on the same
+    patients with the same seed, so every variant's comparison is paired)."""
     stages = []
-    for mixer in config.mixers:
-        for mode in config.modes:
-            for rep in config.seeds:
-                run_dir = out / "runs" / d.name / f"{mixer}-{mode}-s{rep}"
-                stages.append(Stage(
-                    f"train-{d.name}-{mixer}-{mode}-s{rep}", train_stage,
-                    {"data": d.data, "sim_dir": d.sim, "out": run_dir, "mixer": mixer,
-                     "mode": mode, "seed": plan.seed(f"train/{d.name}/{mixer}/{mode}/{rep}"),
-                     "replicate": int(rep), "config": config.train,
-                     "batch_cases": config.batch_cases},
-                    [run_dir / "model.pt"], after=[f"simulator-{d.name}"]))
+    for variant, runs in train.items():
+        out = d.evaluate / variant if variant else d.evaluate
+        stages.append(Stage(
+            f"evaluate-{d.name}-{variant}" if variant else f"evaluate-{d.name}", evaluate_stage,
+            {"data": d.data, "sim_dir": d.sim, "out": out,
+             "run_dirs": [s.kwargs["out"] for s in runs],
+             "true_patients": list(d.true_patients), "extra_test": list(d.extra_test),
+             "seed": plan.seed(f"evaluate/{d.name}"), **({} if config.ope else {"ope": False})},
+            [out / "rollouts.parquet", out / "case_metrics.csv", out / "ope.csv"],
+            after=[f"simulator-{d.name}", *(s.name for s in runs),
+                   *([f"prepare-eval-{d.name}"] if d.extra_test else [])],
+            label=f"evaluate {d.name}" + (f" {variant}" if variant else "")))
     return stages
 
 
@@ -320,25 +343,24 @@ def reproduce(config, out: str | Path, *, source: str | Path | None = None, forc
     if not depts:
         raise ValueError("no department has data: " + "; ".join(f"{k}: {v}" for k, v in skipped.items()))
     train = {d.name: _train_stages(config, plan, out, d) for d in depts}
-    runner.run_parallel([s for stages in train.values() for s in stages], label="train")
-    # the departments' evaluations are independent: in parallel, like the training runs
-    runner.run_parallel([Stage(
-        f"evaluate-{d.name}", evaluate_stage,
-        {"data": d.data, "sim_dir": d.sim, "out": d.evaluate,
-         "run_dirs": [s.kwargs["out"] for s in train[d.name]],
-         "true_patients": list(d.true_patients), "extra_test": list(d.extra_test),
-         "seed": plan.seed(f"evaluate/{d.name}")},
-        [d.evaluate / "rollouts.parquet", d.evaluate / "case_metrics.csv", d.evaluate / "ope.csv"],
-        after=[f"simulator-{d.name}", *(s.name for s in train[d.name]),
-               *([f"prepare-eval-{d.name}"] if d.extra_test else [])],
-        label=f"evaluate {d.name}") for d in depts], label="evaluate")
+    runner.run_parallel([s for by_variant in train.values() for stages in by_variant.values()
+                         for s in stages], label="train")
+    # the departments' (and variants') evaluations are independent: in parallel, like the runs
+    evaluations = {d.name: _evaluate_stages(config, plan, d, train[d.name]) for d in depts}
+    runner.run_parallel([s for stages in evaluations.values() for s in stages], label="evaluate")
     t0 = time.perf_counter()
     paths = {d.name: {"data": d.data, "sim": d.sim, "compare": d.compare} for d in depts}
-    evals = {d.name: {"rollouts": d.evaluate / "rollouts.parquet",
-                      "case_metrics": d.evaluate / "case_metrics.csv",
-                      "ope": d.evaluate / "ope.csv"} for d in depts}
-    md, html = _write_report(out, config, runner, paths, evals, seeds=plan.to_dict(),
-                             skipped_departments=skipped, synthetic=source is None)
+    evals = {f"{d}/{s.kwargs['out'].name}" if config.variants else d:
+             {"rollouts": s.kwargs["out"] / "rollouts.parquet",
+              "case_metrics": s.kwargs["out"] / "case_metrics.csv",
+              "ope": s.kwargs["out"] / "ope.csv"}
+             for d, stages in evaluations.items() for s in stages}
+    if config.variants:
+        md, html = _write_ablation_report(out, config, runner, evals, train,
+                                          seeds=plan.to_dict(), synthetic=source is None)
+    else:
+        md, html = _write_report(out, config, runner, paths, evals, seeds=plan.to_dict(),
+                                 skipped_departments=skipped, synthetic=source is None)
     runner.timings["report"] = time.perf_counter() - t0
     return ReproduceResult(out, md, html, runner.timings, runner.facts, runner.skipped,
                            plan.to_dict(), skipped)
@@ -367,5 +389,43 @@ def _write_report(out: Path, config, runner: StageRunner, depts: dict[str, dict[
                             intro=intro, extra_tables=tables, extra_figures=figures,
                             config={**plain(config), "resolved_seeds": seeds or {}},
                             timings=dict(runner.timings), ope=load_ope(evals.values()))
+    paths = write_report(rep, out)
+    return paths["md"], paths["html"]
+
+
+def _write_ablation_report(out: Path, config, runner: StageRunner,
+                           evals: dict[str, dict[str, Path]],
+                           train: dict[str, dict[str, list[Stage]]], *, seeds: dict,
+                           synthetic: bool) -> tuple[Path, Path]:
+    """report.md / report.html of an ablation (``config.variants``): the targets and one
+    ablation table per department, from the variants' case metrics (:mod:`vdmadrl.eval.ablation`)."""
+    import pandas as pd
+
+    from vdmadrl.eval.ablation import ablation_report
+    from vdmadrl.eval.evaluation import reproduce_intro
+    from vdmadrl.eval.report import write_report
+
+    cm = pd.concat([pd.read_csv(p["case_metrics"], keep_default_na=False, na_values=[""])
+                    for p in evals.values()], ignore_index=True)
+    for col in ("mixer", "mode"):
+        cm[col] = cm[col].fillna("").astype(str)
+    budgets: dict[tuple[str, str], dict[str, float]] = {}
+    for dept, by_variant in train.items():
+        for variant, stages in by_variant.items():
+            for st in stages:
+                method = f"{variant}:{st.kwargs['mixer']}/{st.kwargs['mode']}"
+                b = budgets.setdefault((dept, method), {"n_updates": 0.0, "env_steps": 0.0, "n": 0})
+                facts = runner.facts.get(st.name, {})
+                b["n_updates"] += facts.get("n_updates", float("nan"))
+                b["env_steps"] += facts.get("env_steps", float("nan"))
+                b["n"] += 1
+    for b in budgets.values():
+        b["n_updates"] /= b["n"]
+        b["env_steps"] /= b["n"]
+    intro = reproduce_intro(config, departments=list(train), synthetic=synthetic, skipped={})
+    rep = ablation_report(cm, title=f"vdmadrl reproduce: preset {config.preset} (ablation)",
+                          intro=intro, budgets=budgets,
+                          config={**plain(config), "resolved_seeds": seeds},
+                          timings=dict(runner.timings))
     paths = write_report(rep, out)
     return paths["md"], paths["html"]

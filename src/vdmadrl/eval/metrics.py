@@ -294,9 +294,15 @@ CASE_KEYS: tuple[str, ...] = ("policy", "mixer", "mode", "seed", "env", "departm
 
 def method_label(policy: str, mixer: str, mode: str) -> str:
     """The method a row belongs to, seeds pooled: ``"qmix/online"`` for a trained agent
-    (non-empty mixer), else the policy name (``"human"``, ``"pid"``, ...)."""
+    (non-empty mixer), ``"inputs:qmix/online"`` for one of an ablation variant (its policy
+    name ``"inputs:qmix/online/seed0"``), else the policy name (``"human"``, ``"pid"``, ...).
+
+    >>> method_label("inputs:qmix/online/seed2", "qmix", "online")
+    'inputs:qmix/online'
+    """
     if mixer:
-        return f"{mixer}/{mode}" if mode else mixer
+        variant = policy.split(":", 1)[0] + ":" if ":" in policy else ""
+        return variant + (f"{mixer}/{mode}" if mode else mixer)
     return policy
 
 

@@ -172,7 +172,8 @@ class GreedyAgentPolicy:
         """Load ``run_dir/model.pt`` and label it from ``run_dir/config.json`` (the files of
         :func:`vdmadrl.marl.train.run_training`): ``"<mixer>/<mode>/seed<seed>"``, where the
         seed is the run's replicate label in ``inputs.json`` when there is one (a run of the
-        ``reproduce`` grid trains with a child seed of the master seed)."""
+        ``reproduce`` grid trains with a child seed of the master seed), prefixed by
+        ``"<variant>:"`` for a run of an ablation variant."""
         from vdmadrl.marl.learner import Learner
 
         run_dir = Path(run_dir)
@@ -183,9 +184,13 @@ class GreedyAgentPolicy:
         cfg = json.loads(cfg_path.read_text())
         mixer, mode, seed = cfg["learner"]["mixer"], cfg["mode"], int(cfg["seed"])
         inputs = run_dir / "inputs.json"
+        variant = ""
         if inputs.exists():  # a run of a grid is labelled by its replicate, not its child seed
-            seed = int(json.loads(inputs.read_text()).get("replicate", seed))
-        meta = PolicyMeta(name or f"{mixer}/{mode}/seed{seed}", mixer=mixer, mode=mode, seed=seed)
+            info = json.loads(inputs.read_text())
+            seed = int(info.get("replicate", seed))
+            variant = str(info.get("variant", ""))
+        label = f"{variant}:{mixer}/{mode}/seed{seed}" if variant else f"{mixer}/{mode}/seed{seed}"
+        meta = PolicyMeta(name or label, mixer=mixer, mode=mode, seed=seed)
         return cls(Learner.load(model), meta, inputs=_run_inputs(cfg))
 
     def reset(self, obs: Observation) -> None:
