@@ -245,6 +245,9 @@ def sim_fit(
     concentrations: Annotated[str, typer.Option(
         help="where the env's CP/CE come from: nominal (the pump's Schnider/Minto on the doses) | "
              "model (the patient model, the paper's form)")] = "nominal",
+    ensemble: Annotated[int, typer.Option(
+        help="patient models in the ensemble: the model itself plus M-1 fitted on bootstrap "
+             "resamples of the training cases (train's env.ensemble draws from them)")] = 1,
 ) -> None:
     """Fit one patient model on the training split; save it with the state encoder and action levels."""
     from vdmadrl.config import ReproduceConfig
@@ -254,6 +257,7 @@ def sim_fit(
 
     _at_least(2, levels=levels)
     _at_least(0, seed=seed)
+    _at_least(1, ensemble=ensemble)
     levels = ReproduceConfig().n_levels if levels is None else levels
     params = _params(param)
     unknown = sorted(set(params) - {model})
@@ -261,7 +265,7 @@ def sim_fit(
         raise ValueError(f"--param given for {unknown}, but the model is {model!r}")
     check_writable(out, folder=True)
     path = fit_model(load_dataset(data), model, out, params=params.get(model), feature_set=feature_set,
-                     n_levels=levels, seed=seed, concentrations=concentrations)
+                     n_levels=levels, seed=seed, concentrations=concentrations, ensemble=ensemble)
     typer.echo(f"simulator: {path}")
 
 

@@ -51,6 +51,9 @@ class ReproduceConfig:
             models on the doses and ``sim_model`` predicts the vital signs; ``"model"``:
             ``sim_model`` predicts all nine signals, the paper's form
             (:mod:`vdmadrl.sim.simulator`).
+        sim_ensemble: patient models fitted for the training simulator (1, the paper: the
+            model alone; M: plus M - 1 on bootstrap resamples of the training cases, for
+            ``train.env.ensemble``; :mod:`vdmadrl.sim.uncertainty`).
         n_levels: action levels per drug (including 0).
         mixers, modes, seeds: the training grid (7 x 2 x seeds runs per department).
         train: the training settings of every run (mixer, mode and seed filled in).
@@ -70,6 +73,7 @@ class ReproduceConfig:
     model_params: dict[str, dict[str, Any]] = field(default_factory=dict)
     sim_model: str = "rf"
     sim_concentrations: str = "nominal"
+    sim_ensemble: int = 1
     n_levels: int = 5
     mixers: tuple[str, ...] = paper_mixers()
     modes: tuple[str, ...] = ("online", "offline")
@@ -102,9 +106,13 @@ class ReproduceConfig:
         bad = sorted(set(self.modes) - {"online", "offline"})
         if bad:
             raise ValueError(f"unknown modes {bad}; use online and/or offline")
-        for name, lo in (("synth_cases", 1), ("n_levels", 2), ("batch_cases", 1), ("seed", 0)):
+        for name, lo in (("synth_cases", 1), ("n_levels", 2), ("batch_cases", 1), ("seed", 0),
+                         ("sim_ensemble", 1)):
             if getattr(self, name) < lo:
                 raise ValueError(f"{name} must be >= {lo}, got {getattr(self, name)!r}")
+        if self.train.env.ensemble > self.sim_ensemble:
+            raise ValueError(f"train.env.ensemble={self.train.env.ensemble} needs sim_ensemble "
+                             f">= it, got {self.sim_ensemble}")
         if self.jobs is not None and self.jobs < 1:
             raise ValueError(f"jobs must be >= 1 or None, got {self.jobs!r}")
         if any(s < 0 for s in self.seeds):

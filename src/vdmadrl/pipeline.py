@@ -98,14 +98,14 @@ def compare_stage(data: Path, out: Path, *, models: Sequence[str], params: dict[
 
 
 def simulator_stage(data: Path, out: Path, *, model: str, params: dict | None, n_levels: int,
-                    seed: int, concentrations: str) -> dict:
+                    seed: int, concentrations: str, ensemble: int = 1) -> dict:
     """The training simulator: ``model`` fitted on the training split, with the state encoder
-    and the action levels (`vdmadrl sim fit`)."""
+    and the action levels (`vdmadrl sim fit`); ``ensemble`` members in all."""
     from vdmadrl.data.dataset import load_dataset
     from vdmadrl.sim.compare import fit_model
 
     fit_model(load_dataset(data), model, out, params=params, n_levels=n_levels, seed=seed,
-              concentrations=concentrations)
+              concentrations=concentrations, ensemble=ensemble)
     return {}
 
 
@@ -246,7 +246,9 @@ def _department_stages(runner: StageRunner, config, plan: SeedPlan, out: Path, d
                      {"data": d.data, "out": d.sim, "model": config.sim_model,
                       "params": config.model_params.get(config.sim_model),
                       "n_levels": config.n_levels, "seed": plan.seed(f"simulator/{dept}"),
-                      "concentrations": config.sim_concentrations},
+                      "concentrations": config.sim_concentrations,
+                      # only when set: the stage key of a one-model simulator stays as it was
+                      **({"ensemble": config.sim_ensemble} if config.sim_ensemble != 1 else {})},
                      [d.sim], after=[f"prepare-{dept}"], label=f"simulator {dept}"))
     return d
 

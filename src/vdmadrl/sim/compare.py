@@ -99,6 +99,7 @@ def fit_model(
     seed: int = 0,
     concentrations: str = "nominal",
     pump_models: tuple[str, str] = ("schnider", "minto"),
+    ensemble: int = 1,
 ) -> Path:
     """Fit patient model ``name`` on the training split and save it as a simulator directory.
 
@@ -116,27 +117,39 @@ def fit_model(
         concentrations: ``"nominal"``: the env's CP/CE come from the pump's PK models
             ``pump_models`` (propofol, remifentanil) on the doses; ``"model"``: from the
             patient model, the paper's form (:mod:`vdmadrl.sim.simulator`).
+        ensemble: M, the patient models of the ensemble (:mod:`vdmadrl.sim.uncertainty`):
+            the model above is member 0 (unchanged); M - 1 more are fitted on bootstrap
+            resamples of the training cases. The model's training residuals are stored for
+            every M.
     """
     from vdmadrl.sim.simulator import CONCENTRATIONS, Simulator, save_simulator
+    from vdmadrl.sim.uncertainty import fit_members, fit_with_residuals, write_ensemble
 
     if concentrations not in CONCENTRATIONS:
         raise ValueError(f"concentrations must be one of {CONCENTRATIONS}, got {concentrations!r}")
+    if ensemble < 1:
+        raise ValueError(f"ensemble must be >= 1, got {ensemble}")
 
     params = dict(params or {})
     params.setdefault("random_state", seed)
     model = make_model(name, feature_set=feature_set, **params)
     pairs = make_pairs(df, feature_set, split="train")
     t0 = time.perf_counter()
-    model.fit(pairs.X, pairs.Y)
+    residuals = fit_with_residuals(model, pairs)  # model.fit(pairs.X, pairs.Y), and residuals
     fit_s = time.perf_counter() - t0
     info = {"dataset": {"n_train_pairs": len(pairs), "n_train_cases": len(np.unique(pairs.caseid)),
                         "departments": sorted(map(str, df["department"].unique()))},
             "fit_s": fit_s, "seed": seed, "concentrations": concentrations}
     if concentrations == "nominal":
         info["pump_models"] = list(pump_models)
+    log.info("fitted %s on %d pairs in %.0f s", name, len(pairs), fit_s)
+    members = fit_members(name, pairs, n_members=ensemble, seed=seed, params=params,
+                          feature_set=feature_set)
+    out_dir = Path(out_dir)
+    (out_dir / "simulator.json").unlink(missing_ok=True)  # written last, by save_simulator
+    info.update(write_ensemble(out_dir, members, residuals))
     sim = Simulator(model=model, encoder=fit_state_encoder(df, encoder),
                     levels=fit_action_levels(df, n_levels, method=level_method), info=info)
-    log.info("fitted %s on %d pairs in %.0f s", name, len(pairs), fit_s)
     return save_simulator(sim, out_dir)
 
 

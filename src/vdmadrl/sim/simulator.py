@@ -8,6 +8,8 @@
     model/           the patient model (vdmadrl.sim.io.save_model)
     encoder.json     the StateEncoder fitted on the training split
     levels.json      the ActionLevels fitted on the training split
+    residuals.npz    the model's one-step training residuals; ensemble/ the extra members of
+                     an ensemble (both :mod:`vdmadrl.sim.uncertainty`)
 
 so the agents trained on this simulator see states encoded, and doses discretized, exactly as
 the offline transitions built from the same files (:mod:`vdmadrl.sim.features`).
@@ -48,6 +50,9 @@ class Simulator:
     encoder: StateEncoder
     levels: ActionLevels
     info: dict[str, Any] = field(default_factory=dict)
+    directory: Path | None = None
+    """The folder it was loaded from (set by :func:`load_simulator`; where the ensemble
+    members and residuals of :mod:`vdmadrl.sim.uncertainty` are read from); not saved."""
 
     def __post_init__(self) -> None:
         if self.concentrations not in CONCENTRATIONS:
@@ -131,4 +136,4 @@ def load_simulator(directory: str | Path) -> Simulator:
             raise ValueError(f"{directory / name}: {exc}") from None
     encoder, levels = parts
     info = {k: v for k, v in meta.items() if k not in ("format", "version")}
-    return Simulator(model=model, encoder=encoder, levels=levels, info=info)
+    return Simulator(model=model, encoder=encoder, levels=levels, info=info, directory=directory)

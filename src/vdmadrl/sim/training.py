@@ -45,7 +45,9 @@ def train_dynamics(sim: Any, train: pd.DataFrame, config: Any, *, seed: int) -> 
     if env.source != "model":
         raise NotImplementedError(f"source={env.source!r} is not implemented yet")
     if env.ensemble > 1 or env.residual_noise:
-        raise NotImplementedError("ensemble / residual_noise are not implemented yet")
+        from vdmadrl.sim.uncertainty import ensemble_dynamics
+
+        return ensemble_dynamics(sim, n_members=env.ensemble, residual_noise=env.residual_noise)
     return sim.dynamics()
 
 
@@ -59,7 +61,11 @@ def wrap_env(env: Any, config: Any) -> Any:
     """The wrappers the config asks for, over a batched env."""
     e = config.env
     if e.mopo_lambda > 0 or e.morel_threshold is not None:
-        raise NotImplementedError("mopo_lambda / morel_threshold are not implemented yet")
+        from vdmadrl.sim.uncertainty import UncertaintyPenaltyEnv
+
+        env = UncertaintyPenaltyEnv(env, mopo_lambda=e.mopo_lambda,
+                                    morel_threshold=e.morel_threshold,
+                                    morel_penalty=e.morel_penalty)
     if e.action_change_penalty > 0:
         raise NotImplementedError("action_change_penalty is not implemented yet")
     if config.inputs.features or config.inputs.stack > 1:
