@@ -35,3 +35,17 @@ def test_cli_sim_bad_param(tmp_path):
     assert res.exit_code == 2 and "but the model is 'rf'" in res.output
     res = CliRunner().invoke(app, ["sim", "fit", "--data", str(data), "--concentrations", "rf"])
     assert res.exit_code == 2 and "concentrations must be one of" in res.output
+
+
+def test_cli_sim_fit_ensemble(tmp_path):
+    from vdmadrl.sim.uncertainty import load_members
+
+    data = save_dataset(toy_dataset(6, 30), tmp_path / "toy.parquet")
+    res = CliRunner().invoke(app, ["sim", "fit", "--data", str(data), "--out",
+                                   str(tmp_path / "sim"), "--param", "rf.n_estimators=3",
+                                   "--ensemble", "2"])
+    assert res.exit_code == 0, res.output
+    sim = load_simulator(tmp_path / "sim")
+    assert sim.info["ensemble"]["n_members"] == 2 and len(load_members(sim, 2)) == 2
+    res = CliRunner().invoke(app, ["sim", "fit", "--data", str(data), "--ensemble", "0"])
+    assert res.exit_code == 2 and "ensemble" in res.output

@@ -142,8 +142,10 @@ def test_residuals_are_out_of_bag_as_sklearn_computes_them(train_pairs):
     assert ok.sum() == len(res.values) > 0.9 * len(want)
     np.testing.assert_allclose(res.values, want[ok], rtol=0, atol=1e-9)
     # and the forest is the one a plain fit gives
-    plain = RandomForestPatientModel(n_estimators=8, random_state=1).fit(train_pairs.X, train_pairs.Y)
-    np.testing.assert_array_equal(plain.predict(train_pairs.X[:50]), model.predict(train_pairs.X[:50]))
+    plain = RandomForestPatientModel(n_estimators=8, random_state=1)
+    plain.fit(train_pairs.X, train_pairs.Y)
+    x = train_pairs.X[:50]
+    np.testing.assert_array_equal(plain.predict(x), model.predict(x))
 
 
 def test_residuals_in_sample_for_other_models_and_round_trip(train_pairs, tmp_path):
@@ -190,7 +192,8 @@ def test_one_member_without_noise_is_the_simulators_dynamics(sims, cases):
     """EnsembleDynamics of member 0 alone gives ModelDynamics's numbers exactly."""
     _, three = sims
     a = _rollout(_env(three, three.dynamics(), cases, 4), cases.caseid[:4], 0, 12)
-    b = _rollout(_env(three, ensemble_dynamics(three, n_members=1), cases, 4), cases.caseid[:4], 0, 12)
+    one_member = ensemble_dynamics(three, n_members=1)
+    b = _rollout(_env(three, one_member, cases, 4), cases.caseid[:4], 0, 12)
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x[4]["state_raw"], y[4]["state_raw"])
         np.testing.assert_array_equal(x[1], y[1])
@@ -348,7 +351,8 @@ def test_mopo_subtracts_lambda_times_disagreement_over_50(parts):
     """u = 10 BIS points, lambda = 2: the reward drops by 2 * 10 / 50 = 0.4 exactly."""
     cases, enc, lev = parts
     dyn = ScriptedDisagreement([[10.0, 0.0], [10.0, 25.0]])
-    base = BatchedAnesthesiaEnv(ScriptedDisagreement([[0, 0], [0, 0]]), cases, enc, lev, batch_size=2)
+    base = BatchedAnesthesiaEnv(ScriptedDisagreement([[0, 0], [0, 0]]), cases, enc, lev,
+                                batch_size=2)
     env = UncertaintyPenaltyEnv(BatchedAnesthesiaEnv(dyn, cases, enc, lev, batch_size=2),
                                 mopo_lambda=2.0)
     ids = cases.caseid[:2]
@@ -390,7 +394,6 @@ def test_morel_halts_exactly_where_the_disagreement_passes_the_threshold(parts):
 def test_morel_halting_ends_the_online_episode_without_bootstrap(parts):
     """The online loop stores the halting transition with terminated=True (the learner's TD
     target drops the bootstrap there) and nothing of that slot afterwards."""
-    from vdmadrl.marl.buffer import ReplayBuffer
     from vdmadrl.marl.learner import Learner
     from vdmadrl.marl.online import rollout_round
 
@@ -482,6 +485,6 @@ def test_reproduce_config_checks_the_ensemble():
     with pytest.raises(ValueError, match="sim_ensemble"):
         ReproduceConfig(sim_ensemble=0)
     train = TrainConfig(env=TrainEnvConfig(ensemble=3))
-    with pytest.raises(ValueError, match="train.env.ensemble=3"):
+    with pytest.raises(ValueError, match=r"train\.env\.ensemble=3"):
         ReproduceConfig(train=train, sim_ensemble=2)
     assert ReproduceConfig(train=train, sim_ensemble=3).sim_ensemble == 3

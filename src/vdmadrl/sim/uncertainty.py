@@ -112,7 +112,8 @@ class Residuals:
     def __post_init__(self) -> None:
         v = np.asarray(self.values, dtype=np.float64)
         if v.ndim != 2 or v.shape[1] != len(NEXT_STATE) or len(v) == 0:
-            raise ValueError(f"residuals must have shape (N >= 1, {len(NEXT_STATE)}), got {v.shape}")
+            raise ValueError(f"residuals must have shape (N >= 1, {len(NEXT_STATE)}), "
+                             f"got {v.shape}")
         if np.isinf(v).any():
             raise ValueError("residuals contain infinite values")
         if self.kind not in ("oob", "in_sample"):
@@ -155,7 +156,8 @@ def _oob_residuals(model: PatientModel, rf: Any, pairs: Pairs) -> Residuals | No
         oob = np.ones(n, dtype=bool)
         oob[drawn] = False
         if oob.any():
-            total[oob] += np.asarray(tree.predict(rows[oob]), dtype=np.float64).reshape(-1, total.shape[1])
+            pred = np.asarray(tree.predict(rows[oob]), dtype=np.float64)
+            total[oob] += pred.reshape(-1, total.shape[1])
             count[oob] += 1
     ok = count > 0
     if not ok.any():
@@ -230,7 +232,8 @@ def fit_members(name: str, pairs: Pairs, *, n_members: int, seed: int,
         rng = np.random.default_rng([int(seed), m])
         idx = case_bootstrap(pairs.caseid, rng)
         rs = int(rng.integers(2**31 - 1))
-        model = make_model(name, feature_set=fs.volume_input, **{**(params or {}), "random_state": rs})
+        model = make_model(name, feature_set=fs.volume_input,
+                           **{**(params or {}), "random_state": rs})
         model.fit(pairs.X[idx], pairs.Y[idx])
         log.info("ensemble member %d/%d fitted on %d pairs", m, n_members - 1, len(idx))
         out.append((model, rs))
