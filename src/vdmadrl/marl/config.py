@@ -250,6 +250,12 @@ class TrainEnvConfig:
             raise ValueError(f"mopo_lambda must be >= 0, got {self.mopo_lambda}")
         if (self.mopo_lambda > 0 or self.morel_threshold is not None) and self.ensemble < 2:
             raise ValueError("mopo_lambda and morel_threshold need an ensemble (ensemble >= 2)")
+        if self.source != "model" and (self.mopo_lambda > 0 or self.morel_threshold is not None):
+            raise ValueError("mopo_lambda and morel_threshold need source='model' (the "
+                             "physiology engine has no ensemble to disagree)")
+        if self.source == "physiology" and (self.ensemble > 1 or self.residual_noise):
+            raise ValueError("ensemble and residual_noise change the learned model; with "
+                             "source='physiology' there is none")
         if self.morel_threshold is not None and not self.morel_threshold > 0:
             raise ValueError(f"morel_threshold must be > 0 or None, got {self.morel_threshold}")
         _positive("reward_sigma", self.reward_sigma)

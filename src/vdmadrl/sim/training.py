@@ -50,17 +50,21 @@ def train_dynamics(sim: Any, train: pd.DataFrame, config: Any, *, seed: int) -> 
     (:class:`~vdmadrl.sim.randomized.MixedDynamics`, ``physiology_fraction``).
     """
     env = config.env
-    if env.ensemble > 1 or env.residual_noise:
-        raise NotImplementedError("ensemble / residual_noise are not implemented yet")
+    if env.ensemble > 1 or env.residual_noise:  # the learned model's part
+        from vdmadrl.sim.uncertainty import ensemble_dynamics
+
+        model = ensemble_dynamics(sim, n_members=env.ensemble, residual_noise=env.residual_noise)
+    else:
+        model = sim.dynamics()
     if env.source == "model":
-        return sim.dynamics()
+        return model
     from vdmadrl.sim.randomized import MixedDynamics, RandomizedPatientDynamics
 
     physiology = RandomizedPatientDynamics.from_dataset(train, seed=seed)
     if env.source == "physiology":
         return physiology
-    return MixedDynamics(sim.dynamics(), physiology,
-                         physiology_fraction=env.physiology_fraction, seed=seed)
+    return MixedDynamics(model, physiology, physiology_fraction=env.physiology_fraction,
+                         seed=seed)
 
 
 def train_reward(config: Any) -> RewardFn:
@@ -73,7 +77,11 @@ def wrap_env(env: Any, config: Any) -> Any:
     """The wrappers the config asks for, over a batched env."""
     e = config.env
     if e.mopo_lambda > 0 or e.morel_threshold is not None:
-        raise NotImplementedError("mopo_lambda / morel_threshold are not implemented yet")
+        from vdmadrl.sim.uncertainty import UncertaintyPenaltyEnv
+
+        env = UncertaintyPenaltyEnv(env, mopo_lambda=e.mopo_lambda,
+                                    morel_threshold=e.morel_threshold,
+                                    morel_penalty=e.morel_penalty)
     if e.action_change_penalty > 0:
         raise NotImplementedError("action_change_penalty is not implemented yet")
     inputs = AgentInputs.from_config(config.inputs)
