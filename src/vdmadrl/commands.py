@@ -22,7 +22,11 @@ def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: 
     (``batch_cases`` at a time; 1 reproduces the paper's Algorithm 1 exactly). Offline, they
     learn from the training cases' recorded transitions, the recorded doses mapped to the
     nearest action levels; state encoding, action levels and reward are the simulator's,
-    so both modes see the same numbers.
+    so both modes see the same numbers. The options of ``config.env`` and ``config.inputs``
+    change them (:mod:`vdmadrl.sim.training`); a run whose levels are not the simulator's
+    writes them to ``out/levels.json``, and the evaluation doses its agents through them.
+    With ``config.value_check_every > 0`` the value check rolls the greedy policy out in a
+    separate env (:func:`~vdmadrl.sim.training.value_check_env`).
 
     Args:
         data: the dataset (Parquet).
@@ -45,7 +49,13 @@ def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: 
     from vdmadrl.marl.config import TrainConfig
     from vdmadrl.marl.train import run_training
     from vdmadrl.sim.simulator import load_simulator
-    from vdmadrl.sim.training import run_levels, training_env, training_transitions
+    from vdmadrl.sim.levels import LEVELS_FILE, save_run_levels
+    from vdmadrl.sim.training import (
+        run_levels,
+        training_env,
+        training_transitions,
+        value_check_env,
+    )
 
     torch.set_num_threads(1)
     base = config or TrainConfig()
@@ -54,15 +64,25 @@ def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: 
     train = load_dataset(data, split="train")
     sim = load_simulator(sim_dir)
     out = Path(out)
+    levels = run_levels(sim, train, cfg)
+    case_ids = np.unique(train["caseid"].to_numpy())
+    checks = {}
+    if cfg.value_check_every > 0:  # its own env: the training env's state stays untouched
+        checks = {"value_case_ids": case_ids,
+                  "value_env": value_check_env(sim, train, cfg, seed=seed, batch_size=min(
+                      cfg.value_check_cases, case_ids.size))}
     if mode == "online":
         env = training_env(sim, train, cfg, batch_size=batch_cases, seed=seed)
-        result = run_training(cfg, out, env=env, case_ids=np.unique(train["caseid"].to_numpy()),
-                              resume=resume, progress=progress)
+        result = run_training(cfg, out, env=env, case_ids=case_ids, resume=resume,
+                              progress=progress, **checks)
     else:
         ts = TransitionSet.from_transitions(training_transitions(sim, train, cfg))
-        result = run_training(cfg, out, transitions=ts,
-                              n_actions=run_levels(sim, train, cfg).n_levels,
-                              resume=resume, progress=progress)
+        result = run_training(cfg, out, transitions=ts, n_actions=levels.n_levels,
+                              resume=resume, progress=progress, **checks)
+    if levels is not sim.levels:  # the evaluation doses this run's agents through them
+        save_run_levels(out, levels)
+    else:
+        (out / LEVELS_FILE).unlink(missing_ok=True)
     inputs = {"data": str(data), "sim": str(sim_dir),
               "replicate": int(seed if replicate is None else replicate)}
     write_json(out / "inputs.json", inputs)

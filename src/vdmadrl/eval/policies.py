@@ -46,7 +46,8 @@ import pandas as pd
 
 from vdmadrl.signals import PUMP_MAX_ML_PER_STEP, STEP_S, SYRINGE_CONC
 from vdmadrl.sim.features import STATE_INDEX
-from vdmadrl.sim.spaces import ActionLevels
+from vdmadrl.sim.levels import load_run_levels
+from vdmadrl.sim.spaces import NO_PREVIOUS_ACTION, ActionLevels
 
 __all__ = [
     "ClinicianAdapter",
@@ -146,16 +147,32 @@ class GreedyAgentPolicy:
         learner: a :class:`~vdmadrl.marl.learner.Learner` (anything with
             ``greedy_actions(state (B, S) tensor, last_actions (B, N) tensor) -> (B, N)``).
         meta: its labels.
+        levels: None (default): the agents act on the simulator's levels and output level
+            indices (``output = "levels"``). Else the run's own levels
+            (:mod:`vdmadrl.sim.levels`, ``levels.json`` of the run): the agents output mL
+            (``output = "ml"``), the dose of each greedy level (per-kg levels times the
+            slot's weight), which the env gives as such; the evaluation's reward and metrics
+            are the same as for any policy.
 
     The agents' "previous action" input is the env's (``obs.last_actions``), which starts at
-    :data:`~vdmadrl.sim.spaces.NO_PREVIOUS_ACTION` as in training.
+    :data:`~vdmadrl.sim.spaces.NO_PREVIOUS_ACTION` as in training; with their own levels it
+    is their own last level (from the same start), not the env's nearest simulator level.
     """
 
     output: Literal["levels", "ml"] = "levels"
 
-    def __init__(self, learner: Any, meta: PolicyMeta) -> None:
+    def __init__(self, learner: Any, meta: PolicyMeta, *,
+                 levels: ActionLevels | None = None) -> None:
         self.learner = learner
         self.meta = meta
+        self.levels = levels
+        if levels is not None:
+            k = getattr(learner, "n_actions", levels.n_levels)
+            if k != levels.n_levels:
+                raise ValueError(f"{meta.name}: the learner has {k} action levels, its levels "
+                                 f"{levels.n_levels}")
+            self.output = "ml"
+        self._last = np.zeros((0, 2), dtype=np.int64)
 
     @classmethod
     def from_run(cls, run_dir: str | Path, *, name: str | None = None) -> GreedyAgentPolicy:
@@ -176,18 +193,27 @@ class GreedyAgentPolicy:
         if inputs.exists():  # a run of a grid is labelled by its replicate, not its child seed
             seed = int(json.loads(inputs.read_text()).get("replicate", seed))
         meta = PolicyMeta(name or f"{mixer}/{mode}/seed{seed}", mixer=mixer, mode=mode, seed=seed)
-        return cls(Learner.load(model), meta)
+        return cls(Learner.load(model), meta, levels=load_run_levels(run_dir))
 
     def reset(self, obs: Observation) -> None:
-        pass
+        self._last = np.full((obs.batch_size, 2), NO_PREVIOUS_ACTION, dtype=np.int64)
 
     def act(self, obs: Observation) -> np.ndarray:
         import torch
 
+        if self.levels is not None and self._last.shape != (obs.batch_size, 2):
+            raise RuntimeError("GreedyAgentPolicy.act before reset")
+        last = obs.last_actions if self.levels is None else self._last
         with torch.no_grad():
             a = self.learner.greedy_actions(torch.from_numpy(np.asarray(obs.state, np.float32)),
-                                            torch.from_numpy(np.asarray(obs.last_actions, np.int64)))
-        return np.asarray(a.cpu().numpy(), dtype=np.int64)
+                                            torch.from_numpy(np.asarray(last, np.int64)))
+        a = np.asarray(a.cpu().numpy(), dtype=np.int64)
+        if self.levels is None:
+            return a
+        self._last = np.where(np.asarray(obs.active)[:, None], a, self._last)
+        if self.levels.per_kg:
+            return self.levels.doses(a, weight_kg=obs.state_raw[:, _WEIGHT])
+        return self.levels.doses(a)
 
 
 # ---------------------------------------------------------------------------------------------

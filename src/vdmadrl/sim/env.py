@@ -56,6 +56,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _BIS = STATE_INDEX["bis"]
+_WEIGHT = STATE_INDEX["weight"]
 
 StepResult = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]
 """(next_state (B, S) float32, reward (B,) float32, terminated (B,), truncated (B,), info)."""
@@ -143,7 +144,8 @@ class BatchedAnesthesiaEnv:
             ``TruePatientDynamics``).
         cases: the :class:`CaseTable` episodes are drawn from.
         encoder: the state encoder (the agents' view).
-        levels: the dose levels; ``n_actions`` is their K.
+        levels: the dose levels; ``n_actions`` is their K. Per-kg levels
+            (:class:`~vdmadrl.sim.levels.PerKgActionLevels`) dose each slot by its weight.
         batch_size: B, the number of slots.
         reward_fn: (B,) BIS at t+1 -> (B,) reward.
 
@@ -235,6 +237,8 @@ class BatchedAnesthesiaEnv:
         if not np.issubdtype(actions.dtype, np.integer):
             raise ValueError(f"actions must be integer level indices, got dtype {actions.dtype}")
         act = np.where(self.active[:, None], actions, 0).astype(np.int64)
+        if self.levels.per_kg:  # mL per kg: the dose of a level is level x the slot's weight
+            return self._transition(self.levels.doses(act, weight_kg=self._weight_kg()), act)
         return self._transition(self.levels.doses(act), act)
 
     def step_doses(self, doses_ml: np.ndarray, *,
@@ -254,11 +258,17 @@ class BatchedAnesthesiaEnv:
         if not np.all(np.isfinite(doses[self.active])):
             raise ValueError(f"non-finite doses for active slots at step {int(self.t.max())}")
         doses = np.clip(np.nan_to_num(doses), 0.0, max_dose_ml)
+        if self.levels.per_kg:
+            return self._transition(doses, self.levels.nearest(doses, weight_kg=self._weight_kg()))
         return self._transition(doses, self.levels.nearest(doses))
 
     def _check_started(self) -> None:
         if not self._started:
             raise RuntimeError("call reset before step")
+
+    def _weight_kg(self) -> np.ndarray:
+        """(B,) each slot's body weight, kg (for per-kg levels)."""
+        return self.state_raw[:, _WEIGHT]
 
     def _transition(self, doses: np.ndarray, levels: np.ndarray) -> StepResult:
         """DESIGN.md §4: doses -> dynamics -> the 9 signals at t+1; volumes add the doses;

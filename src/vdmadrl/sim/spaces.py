@@ -34,7 +34,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import pandas as pd
@@ -176,6 +176,9 @@ class ActionLevels:
 
     ml: np.ndarray
     method: str = "given"
+    per_kg: ClassVar[bool] = False
+    """False: mL, the same for every patient. True (:class:`vdmadrl.sim.levels.PerKgActionLevels`):
+    mL per kg, and :meth:`doses` and :meth:`nearest` take the patients' ``weight_kg``."""
 
     def __post_init__(self) -> None:
         ml = np.asarray(self.ml, dtype=np.float64)
@@ -334,7 +337,8 @@ def transitions_from_dataset(
 
         reward_fn = gaussian_bis_reward
     p = make_pairs(df, "dose", split=split)
-    actions = levels.nearest(p.doses_ml)
+    actions = (levels.nearest(p.doses_ml, weight_kg=p.state[:, STATE_INDEX["weight"]])
+               if levels.per_kg else levels.nearest(p.doses_ml))
     last_actions = np.zeros_like(actions)
     first = np.ones(len(p), dtype=bool)
     first[1:] = p.segment[1:] != p.segment[:-1]

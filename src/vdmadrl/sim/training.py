@@ -28,7 +28,7 @@ from vdmadrl.sim.reward import RewardFn, get_reward
 from vdmadrl.sim.spaces import ActionLevels, Transitions, transitions_from_dataset
 
 __all__ = ["run_levels", "train_dynamics", "train_reward", "training_env",
-           "training_transitions", "wrap_env"]
+           "training_transitions", "value_check_env", "wrap_env"]
 
 
 def run_levels(sim: Any, train: pd.DataFrame, config: Any) -> ActionLevels:
@@ -36,7 +36,9 @@ def run_levels(sim: Any, train: pd.DataFrame, config: Any) -> ActionLevels:
     env = config.env
     if env.n_levels is None and not env.levels_per_kg:
         return sim.levels
-    raise NotImplementedError("n_levels / levels_per_kg are not implemented yet")
+    from vdmadrl.sim.levels import fit_run_levels
+
+    return fit_run_levels(sim.levels, train, n_levels=env.n_levels, per_kg=env.levels_per_kg)
 
 
 def train_dynamics(sim: Any, train: pd.DataFrame, config: Any, *, seed: int) -> Any:
@@ -60,8 +62,10 @@ def wrap_env(env: Any, config: Any) -> Any:
     e = config.env
     if e.mopo_lambda > 0 or e.morel_threshold is not None:
         raise NotImplementedError("mopo_lambda / morel_threshold are not implemented yet")
-    if e.action_change_penalty > 0:
-        raise NotImplementedError("action_change_penalty is not implemented yet")
+    if e.action_change_penalty > 0:  # innermost: it reads the env's own last levels
+        from vdmadrl.sim.shaping import ActionChangePenaltyEnv
+
+        env = ActionChangePenaltyEnv(env, e.action_change_penalty)
     if config.inputs.features or config.inputs.stack > 1:
         raise NotImplementedError("agent inputs are not implemented yet")
     return env
@@ -82,10 +86,27 @@ def training_env(sim: Any, train: pd.DataFrame, config: Any, *, batch_size: int,
 def training_transitions(sim: Any, train: pd.DataFrame, config: Any) -> Transitions:
     """The offline transitions of a run: the recorded cases with the run's levels, reward and
     agent inputs."""
-    if config.env.action_change_penalty > 0:
-        raise NotImplementedError("action_change_penalty is not implemented yet")
+    from vdmadrl.sim.shaping import penalize_transitions
+
     if config.inputs.features or config.inputs.stack > 1:
         raise NotImplementedError("agent inputs are not implemented yet")
-    return transitions_from_dataset(train, sim.encoder, run_levels(sim, train, config),
-                                    train_reward(config))
+    tr = transitions_from_dataset(train, sim.encoder, run_levels(sim, train, config),
+                                  train_reward(config))
+    return penalize_transitions(tr, config.env.action_change_penalty)  # from tr.last_actions
+
+
+def value_check_env(sim: Any, train: pd.DataFrame, config: Any, *, batch_size: int,
+                    seed: int) -> Any:
+    """The env the value check of :func:`vdmadrl.marl.train.run_training` rolls the greedy
+    policy out in: online, a second instance of the run's training env; offline, the
+    simulator's learned model over the cases of ``train`` with the run's levels, reward and
+    wrappers (what the offline transitions stand for)."""
+    from vdmadrl.sim.env import BatchedAnesthesiaEnv, CaseTable
+
+    if config.mode == "online":
+        return training_env(sim, train, config, batch_size=batch_size, seed=seed)
+    env = BatchedAnesthesiaEnv(sim.dynamics(), CaseTable.from_dataset(train), sim.encoder,
+                               run_levels(sim, train, config), batch_size=batch_size,
+                               reward_fn=train_reward(config))
+    return wrap_env(env, config)
 

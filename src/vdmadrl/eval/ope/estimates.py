@@ -60,6 +60,14 @@ OPE_COLUMNS: tuple[str, ...] = (
 """The columns of :func:`ope_estimates` (and ``ope.csv``)."""
 
 
+_NOT_ESTIMATED: dict[str, Any] = {
+    "policy_match": np.nan, "fqe_value": np.nan, "fqe_per_step": np.nan,
+    "fqe_support": np.nan, "fqe_init_support": np.nan, "fqe_method": "not estimated: own levels",
+    "wis_value": np.nan, "wis_per_step": np.nan, "wis_ess": np.nan, "wis_n_followed": np.nan}
+"""The estimates of a policy left out: one that acts on its run's own action levels
+(:mod:`vdmadrl.sim.levels`), whose greedy levels are not the logged ones."""
+
+
 class _LoggedDoses:
     """The recorded clinicians as a target policy: at a logged ``(s, l)`` the logged level.
 
@@ -139,8 +147,15 @@ def _department_rows(train: Any, test: Any, n_levels: int, policies: Sequence[An
              **estimate(_LoggedDoses(test.state, test.last_actions, test.actions), onehot)}]
     for policy in policies:
         t0 = time.perf_counter()
-        rows.append({**_policy_labels(policy), **common,
-                     **estimate(as_target_policy(policy), mu)})
+        if getattr(policy, "levels", None) is not None:
+            # its levels are not the logged ones: no row of its own actions to compare with
+            log.warning("OPE of %s: left out (NaN row): it acts on the run's own action "
+                        "levels, not the simulator's that the logged doses are mapped to",
+                        policy.meta.name)
+            rows.append({**_policy_labels(policy), **common, **_NOT_ESTIMATED})
+        else:
+            rows.append({**_policy_labels(policy), **common,
+                         **estimate(as_target_policy(policy), mu)})
         log.info("OPE of %s: %.2f s", policy.meta.name, time.perf_counter() - t0)
         done += 1
         if progress is not None:
@@ -162,7 +177,11 @@ def ope_estimates(dataset: pd.DataFrame, sim: Any, policies: Sequence[Any], *, s
         policies: trained policies with ``meta`` (a
             :class:`~vdmadrl.eval.policies.PolicyMeta`) that
             :func:`~vdmadrl.eval.ope.logged.as_target_policy` accepts
-            (:class:`~vdmadrl.eval.policies.GreedyAgentPolicy`).
+            (:class:`~vdmadrl.eval.policies.GreedyAgentPolicy`). A policy with its run's own
+            action levels (``policy.levels``, :mod:`vdmadrl.sim.levels`) is not estimated:
+            its row has NaN estimates (and a logged warning), because the logged actions are
+            the simulator's levels and mapping its doses onto them, and the logged previous
+            levels onto its own, would estimate another policy.
         seed: the forest's seed is ``child_seed(seed, "ope/fqe")``; the behaviour model is
             deterministic.
         n_trees, min_samples_leaf: FQE's extra-trees averager. The default 100 trees: on

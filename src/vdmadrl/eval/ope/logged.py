@@ -120,9 +120,14 @@ def as_target_policy(obj: Any, *, batch_size: int = 65_536) -> TargetPolicy:
     Accepted: an object with ``learner.greedy_actions(state, last_actions)`` (a
     :class:`~vdmadrl.eval.policies.GreedyAgentPolicy`), an object with
     ``greedy_actions`` (a :class:`~vdmadrl.marl.learner.Learner`), both on torch tensors; or
-    a plain callable already of the :data:`TargetPolicy` form. Torch calls run in chunks of
+    a plain callable already of the :data:`TargetPolicy` form. A policy with its run's own
+    action levels (``obj.levels`` set) is refused (ValueError): its levels are not the
+    logged ones. Torch calls run in chunks of
     ``batch_size`` rows. The result checks that ``pi`` returns ``(N, n_agents)`` integers.
     """
+    if getattr(obj, "levels", None) is not None:
+        raise ValueError(f"{getattr(getattr(obj, 'meta', None), 'name', obj)!r} acts on its "
+                         "run's own action levels, not the simulator's that logged data uses")
     greedy = getattr(getattr(obj, "learner", None), "greedy_actions", None)
     greedy = greedy or getattr(obj, "greedy_actions", None)
     if greedy is not None:
