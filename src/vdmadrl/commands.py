@@ -48,8 +48,8 @@ def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: 
     from vdmadrl.marl.buffer import TransitionSet
     from vdmadrl.marl.config import TrainConfig
     from vdmadrl.marl.train import run_training
-    from vdmadrl.sim.simulator import load_simulator
     from vdmadrl.sim.levels import LEVELS_FILE, save_run_levels
+    from vdmadrl.sim.simulator import load_simulator
     from vdmadrl.sim.training import (
         run_levels,
         training_env,

@@ -245,7 +245,7 @@ def test_run_levels_round_trip(tmp_path):
     with pytest.raises(ValueError, match="unknown levels unit"):
         levels_from_dict({**LEVELS.to_dict(), "unit": "mg"})
     (tmp_path / "levels.json").write_text('{"ml": [[0, 1]]}')
-    with pytest.raises(ValueError, match="levels.json"):
+    with pytest.raises(ValueError, match=r"levels\.json"):
         load_run_levels(tmp_path)
 
 

@@ -273,12 +273,23 @@ class TrainConfig:
     """Gradient steps between resumable checkpoints (online: checked after each round)."""
     tensorboard: bool = True
     """Also write TensorBoard events when ``tensorboard`` is importable."""
+    value_check_every: int = 0
+    """Every this many gradient steps, roll the greedy policy (epsilon 0) out from the first
+    record of ``value_check_cases`` training cases and log the online Q_tot(s_0, u_0) against
+    the discounted return it then earns (``value_check.csv``, :mod:`vdmadrl.marl.value_check`);
+    0 (default): never."""
+    value_check_cases: int = 8
+    """Training cases of the value check: the first ones by case id (a fixed set)."""
 
     def __post_init__(self) -> None:
         if self.mode not in ("online", "offline"):
             raise ValueError(f"mode must be 'online' or 'offline', got {self.mode!r}")
         if self.checkpoint_every < 1:
             raise ValueError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
+        if self.value_check_every < 0:
+            raise ValueError(f"value_check_every must be >= 0, got {self.value_check_every}")
+        if self.value_check_cases < 1:
+            raise ValueError(f"value_check_cases must be >= 1, got {self.value_check_cases}")
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
 

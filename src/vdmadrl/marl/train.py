@@ -9,6 +9,11 @@ the ``progress`` callback. Files written to ``out_dir``:
 * ``metrics.csv``: one row per gradient step (always); TensorBoard events in ``tb/`` when
   ``tensorboard`` is importable and ``config.tensorboard``;
 * ``episodes.csv`` (online): return and length of every training case;
+* ``value_check.csv`` (when ``config.value_check_every > 0``): Q_tot at the first state of a
+  fixed set of training cases against the discounted return of the greedy policy from there,
+  one row per check (:mod:`vdmadrl.marl.value_check`). A file of its own, not columns of
+  ``metrics.csv``: that header is fixed by its first row, so the columns would be NaN in all
+  but one row in ``value_check_every``, and the paper's ``metrics.csv`` keeps its columns;
 * ``checkpoint.pt``: the latest resumable state (learner, optimiser, replay buffer, RNG
   states, counters), written atomically every ``checkpoint_every`` gradient steps;
 * ``model.pt``: the final learner (:meth:`Learner.load`).
@@ -42,6 +47,7 @@ from vdmadrl.marl.config import TrainConfig, config_to_dict
 from vdmadrl.marl.learner import Learner
 from vdmadrl.marl.offline import train_offline
 from vdmadrl.marl.online import BatchedEnv, OnlineGenerators, OnlineState, train_online
+from vdmadrl.marl.value_check import VALUE_CHECK_FILE, value_check
 
 __all__ = ["TrainResult", "run_training"]
 
@@ -155,7 +161,8 @@ def _json_roundtrip(d: dict[str, Any]) -> dict[str, Any]:
 def run_training(config: TrainConfig, out_dir: str | Path, *, env: BatchedEnv | None = None,
                  case_ids: np.ndarray | None = None, transitions: TransitionSet | None = None,
                  n_actions: int | None = None, resume: bool = False,
-                 progress: Progress | None = None) -> TrainResult:
+                 progress: Progress | None = None, value_env: BatchedEnv | None = None,
+                 value_case_ids: np.ndarray | None = None) -> TrainResult:
     """Train one mixer online (in ``env`` over ``case_ids``) or offline (on ``transitions``).
 
     Args:
@@ -168,6 +175,11 @@ def run_training(config: TrainConfig, out_dir: str | Path, *, env: BatchedEnv | 
             still exist); online mode takes ``env.n_actions``.
         resume: continue from ``out_dir/checkpoint.pt`` (a fresh start if there is none).
         progress: optional ``progress(done, total, info)`` callback.
+        value_env: the env of the value check (``config.value_check_every > 0``); online
+            the default is ``env`` (the check resets it between two rounds, which start
+            with a reset); offline it is needed.
+        value_case_ids: the cases the check takes its first ``config.value_check_cases`` (by
+            id) from; default ``case_ids``.
     Raises:
         ValueError: missing inputs for the mode; ``out_dir`` holds a run and ``resume`` is
             False; the config differs from the one of the run being resumed.
@@ -186,6 +198,16 @@ def run_training(config: TrainConfig, out_dir: str | Path, *, env: BatchedEnv | 
         dims = {"n_agents": transitions.n_agents, "n_actions": int(n_actions),
                 "state_dim": transitions.state_dim}
 
+    check_every = config.value_check_every
+    check_cases = np.zeros(0, dtype=np.int64)
+    if check_every > 0:
+        value_env = value_env if value_env is not None else env
+        pool = value_case_ids if value_case_ids is not None else case_ids
+        if value_env is None or pool is None:
+            raise ValueError("value_check_every > 0 needs value_env= and value_case_ids= in "
+                             "offline mode (the env to roll the greedy policy out in)")
+        check_cases = np.unique(np.asarray(pool, dtype=np.int64))[:config.value_check_cases]
+
     checkpoint = None
     if resume and ckpt_path.exists():
         saved = read_json(out / CONFIG_FILE, what="run config")
@@ -195,7 +217,7 @@ def run_training(config: TrainConfig, out_dir: str | Path, *, env: BatchedEnv | 
     elif not resume and (ckpt_path.exists() or (out / METRICS_FILE).exists()):
         raise ValueError(f"{out} already holds a run; pass resume=True or choose another out_dir")
     else:
-        for name in (METRICS_FILE, EPISODES_FILE):
+        for name in (METRICS_FILE, EPISODES_FILE, VALUE_CHECK_FILE):
             (out / name).unlink(missing_ok=True)
     write_json(out / CONFIG_FILE, cfg_dict, indent=2)
 
@@ -216,8 +238,10 @@ def run_training(config: TrainConfig, out_dir: str | Path, *, env: BatchedEnv | 
 
     metrics_log = _CsvLog(out / METRICS_FILE)
     episodes_log = _CsvLog(out / EPISODES_FILE)
+    value_log = _CsvLog(out / VALUE_CHECK_FILE)
     n_done = learner.n_updates
     metrics_log.truncate(lambda r: int(r["update"]) <= n_done)
+    value_log.truncate(lambda r: int(r["update"]) <= n_done)
     episodes_log.truncate(lambda r: int(r["episode"]) < online_state.episodes)
     tb = _tensorboard(out, config.tensorboard, purge_step=n_done + 1 if checkpoint else None)
     last_ckpt = [learner.n_updates]
@@ -225,6 +249,7 @@ def run_training(config: TrainConfig, out_dir: str | Path, *, env: BatchedEnv | 
     def save_checkpoint() -> None:
         metrics_log.flush()
         episodes_log.flush()
+        value_log.flush()
         state = {"dims": dims, "learner": learner.state_dict(),
                  "generators": generators.state_dict(),
                  "online_state": dataclasses.asdict(online_state)}
@@ -239,6 +264,14 @@ def run_training(config: TrainConfig, out_dir: str | Path, *, env: BatchedEnv | 
             for k, v in row.items():
                 if k != "update":
                     tb.add_scalar(f"train/{k}", v, row["update"])
+        if check_every > 0 and learner.n_updates % check_every == 0:
+            check = {"update": learner.n_updates,
+                     **value_check(value_env, learner, check_cases, seed=config.seed)}
+            value_log.write(check)
+            if tb is not None:
+                for k, v in check.items():
+                    if k != "update":
+                        tb.add_scalar(f"value_check/{k}", v, check["update"])
         if config.mode == "offline":
             if learner.n_updates % config.checkpoint_every == 0:
                 save_checkpoint()
@@ -275,6 +308,7 @@ def run_training(config: TrainConfig, out_dir: str | Path, *, env: BatchedEnv | 
     finally:
         metrics_log.close()
         episodes_log.close()
+        value_log.close()
         if tb is not None:
             tb.close()
     return TrainResult(out_dir=out, learner=learner, n_updates=learner.n_updates,
