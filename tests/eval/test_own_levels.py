@@ -101,9 +101,19 @@ def test_from_run_reads_the_runs_levels(tmp_path):
         GreedyAgentPolicy.from_run(run)
 
 
+def sim_env(df, sim):
+    from evalkit import FakeDynamics
+
+    from vdmadrl.sim.env import BatchedAnesthesiaEnv, CaseTable
+
+    return BatchedAnesthesiaEnv(FakeDynamics(), CaseTable.from_dataset(df, split="test"),
+                                sim.encoder, sim.levels, batch_size=1)
+
+
 def test_ope_leaves_runs_with_own_levels_out(caplog):
     from vdmadrl.eval.ope import ope_estimates
     from vdmadrl.eval.ope.logged import as_target_policy
+    from vdmadrl.eval.ope.reporting import ope_sentences, ope_table
 
     df = tiny_dataset()
     sim = fake_sim(df)
@@ -121,3 +131,12 @@ def test_ope_leaves_runs_with_own_levels_out(caplog):
     assert left["fqe_method"] == "not estimated: own levels"
     assert left["logged_value"] == rows.loc["vdn/online/seed3", "logged_value"]
     assert "qmix/online/seed0" in caplog.text and "own action levels" in caplog.text
+    # the report shows the row as not estimated (dashes), its sentence skips the NaN support
+    from vdmadrl.eval.metrics import case_metrics
+    from vdmadrl.eval.tables import DASH
+
+    cm = case_metrics(rollout(plain, sim_env(df, sim), env_name="learned"))
+    table = ope_table(out, cm)[0]
+    i = int(np.flatnonzero(table.numeric["policy"].to_numpy() == "qmix/online/seed0")[0])
+    assert table.data.iloc[i][["FQE / step", "WIS / step", "cases followed"]].tolist() == [DASH] * 3
+    assert "FQE per step" in ope_sentences(out, cm)

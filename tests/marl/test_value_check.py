@@ -167,6 +167,9 @@ def test_offline_check_needs_its_env(tmp_path, clinician_set):
                       offline=OfflineConfig(n_updates=10, batch_size=8))
     with pytest.raises(ValueError, match="value_check_every > 0 needs value_env"):
         run_training(cfg, tmp_path / "a", transitions=ts, n_actions=3)
+    with pytest.raises(ValueError, match=r"value_env\.n_actions=4"):
+        run_training(cfg, tmp_path / "c", transitions=ts, n_actions=3,
+                     value_env=ToyBatchedEnv(2, n_actions=4), value_case_ids=case_ids)
     run_training(cfg, tmp_path / "b", transitions=ts, n_actions=3,
                  value_env=ToyBatchedEnv(2, min_len=8, span=3), value_case_ids=np.unique(case_ids))
     assert [int(r["update"]) for r in read_csv(tmp_path / "b" / "value_check.csv")] == [5, 10]

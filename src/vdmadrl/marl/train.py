@@ -207,6 +207,10 @@ def run_training(config: TrainConfig, out_dir: str | Path, *, env: BatchedEnv | 
             raise ValueError("value_check_every > 0 needs value_env= and value_case_ids= in "
                              "offline mode (the env to roll the greedy policy out in)")
         check_cases = np.unique(np.asarray(pool, dtype=np.int64))[:config.value_check_cases]
+        for name, value in dims.items():
+            if getattr(value_env, name) != value:
+                raise ValueError(f"value_env.{name}={getattr(value_env, name)} but the run "
+                                 f"has {name}={value}")
 
     checkpoint = None
     if resume and ckpt_path.exists():

@@ -15,7 +15,8 @@ each enter at one step of the composition below:
    change penalty, extra agent inputs).
 
 :func:`training_env` and :func:`training_transitions` compose them for the online and the
-offline mode.
+offline mode; :func:`value_check_env` is the env the value check rolls the greedy policy out
+in (:mod:`vdmadrl.marl.value_check`).
 """
 
 from __future__ import annotations

@@ -110,7 +110,8 @@ def ope_table(ope: pd.DataFrame, case_metrics: pd.DataFrame) -> list[Table]:
             "FQE init. support": [_num(v, ".2f") for v in rows["fqe_init_support"]],
             "WIS / step": [_num(v) for v in rows["wis_per_step"]],
             "WIS ESS": [_num(v, ".1f") for v in rows["wis_ess"]],
-            "cases followed": [f"{int(k)} / {n_cases}" for k in rows["wis_n_followed"]],
+            "cases followed": [f"{int(k)} / {n_cases}" if np.isfinite(k) else DASH
+                               for k in rows["wis_n_followed"]],  # NaN: not estimated
             "logged = policy": [_num(v, ".2f") for v in rows["policy_match"]],
             "CR / step, learned model": [_num(v) for v in rows["learned"]],
             f"CR / step, {second_label}": [_num(v) for v in rows["second"]],
@@ -220,6 +221,7 @@ def ope_sentences(ope: pd.DataFrame, case_metrics: pd.DataFrame) -> str:
     per = []
     for dep, g in agents.groupby("department", sort=True):
         sup = g["fqe_support"].to_numpy(np.float64)
+        sup = sup[np.isfinite(sup)] if np.isfinite(sup).any() else sup  # NaN: not estimated
         per.append(f"{dep}: FQE per step {_num(g['fqe_per_step'].min())} to "
                    f"{_num(g['fqe_per_step'].max())} over {len(g)} agents, median support "
                    f"{_num(float(np.median(sup)), '.2f')}, WIS defined for "
