@@ -46,7 +46,8 @@ import pandas as pd
 
 from vdmadrl.signals import PUMP_MAX_ML_PER_STEP, STEP_S, SYRINGE_CONC
 from vdmadrl.sim.features import STATE_INDEX
-from vdmadrl.sim.spaces import ActionLevels
+from vdmadrl.sim.levels import load_run_levels
+from vdmadrl.sim.spaces import NO_PREVIOUS_ACTION, ActionLevels
 
 __all__ = [
     "ClinicianAdapter",
@@ -145,6 +146,12 @@ class GreedyAgentPolicy:
         learner: a :class:`~vdmadrl.marl.learner.Learner` (anything with
             ``greedy_actions(state (B, S) tensor, last_actions (B, N) tensor) -> (B, N)``).
         meta: its labels.
+        levels: None (default): the agents act on the simulator's levels and output level
+            indices (``output = "levels"``). Else the run's own levels
+            (:mod:`vdmadrl.sim.levels`, ``levels.json`` of the run): the agents output mL
+            (``output = "ml"``), the dose of each greedy level (per-kg levels times the
+            slot's weight), which the env gives as such; the evaluation's reward and metrics
+            are the same as for any policy.
 
         inputs: the run's extra agent inputs (a :class:`~vdmadrl.sim.inputs.AgentInputs`;
             None: the encoded state alone, the paper's agents). The policy keeps their running
@@ -152,12 +159,14 @@ class GreedyAgentPolicy:
             :meth:`act` for the slots that stepped, so the agents see what they were trained on.
 
     The agents' "previous action" input is the env's (``obs.last_actions``), which starts at
-    :data:`~vdmadrl.sim.spaces.NO_PREVIOUS_ACTION` as in training.
+    :data:`~vdmadrl.sim.spaces.NO_PREVIOUS_ACTION` as in training; with their own levels it
+    is their own last level (from the same start), not the env's nearest simulator level.
     """
 
     output: Literal["levels", "ml"] = "levels"
 
-    def __init__(self, learner: Any, meta: PolicyMeta, *, inputs: Any = None) -> None:
+    def __init__(self, learner: Any, meta: PolicyMeta, *, inputs: Any = None,
+                 levels: ActionLevels | None = None) -> None:
         self.learner = learner
         self.meta = meta
         self.inputs = None if inputs is None or inputs.is_identity else inputs
@@ -166,6 +175,14 @@ class GreedyAgentPolicy:
             raise ValueError(f"inputs give {self.inputs.dim()} numbers per observation but the "
                              f"learner's state_dim is {want}")
         self._obs: np.ndarray | None = None
+        self.levels = levels
+        if levels is not None:
+            k = getattr(learner, "n_actions", levels.n_levels)
+            if k != levels.n_levels:
+                raise ValueError(f"{meta.name}: the learner has {k} action levels, its levels "
+                                 f"{levels.n_levels}")
+            self.output = "ml"
+        self._last = np.zeros((0, 2), dtype=np.int64)
 
     @classmethod
     def from_run(cls, run_dir: str | Path, *, name: str | None = None) -> GreedyAgentPolicy:
@@ -191,9 +208,11 @@ class GreedyAgentPolicy:
             variant = str(info.get("variant", ""))
         label = f"{variant}:{mixer}/{mode}/seed{seed}" if variant else f"{mixer}/{mode}/seed{seed}"
         meta = PolicyMeta(name or label, mixer=mixer, mode=mode, seed=seed)
-        return cls(Learner.load(model), meta, inputs=_run_inputs(cfg))
+        return cls(Learner.load(model), meta, inputs=_run_inputs(cfg),
+                   levels=load_run_levels(run_dir))
 
     def reset(self, obs: Observation) -> None:
+        self._last = np.full((obs.batch_size, 2), NO_PREVIOUS_ACTION, dtype=np.int64)
         if self.inputs is not None:
             self._obs = self.inputs.reset(obs.state_raw, obs.state)
             self._step, self._active = obs.step.copy(), obs.active.copy()
@@ -211,10 +230,19 @@ class GreedyAgentPolicy:
                 self._obs = self.inputs.observe(obs.state_raw, obs.state, stepped)
             self._step, self._active = obs.step.copy(), obs.active.copy()
             state = self._obs
+        if self.levels is not None and self._last.shape != (obs.batch_size, 2):
+            raise RuntimeError("GreedyAgentPolicy.act before reset")
+        last = obs.last_actions if self.levels is None else self._last
         with torch.no_grad():
             a = self.learner.greedy_actions(torch.from_numpy(np.asarray(state, np.float32)),
-                                            torch.from_numpy(np.asarray(obs.last_actions, np.int64)))
-        return np.asarray(a.cpu().numpy(), dtype=np.int64)
+                                            torch.from_numpy(np.asarray(last, np.int64)))
+        a = np.asarray(a.cpu().numpy(), dtype=np.int64)
+        if self.levels is None:
+            return a
+        self._last = np.where(np.asarray(obs.active)[:, None], a, self._last)
+        if self.levels.per_kg:
+            return self.levels.doses(a, weight_kg=obs.state_raw[:, _WEIGHT])
+        return self.levels.doses(a)
 
 
 def _run_inputs(cfg: dict[str, Any]) -> Any:

@@ -60,6 +60,14 @@ OPE_COLUMNS: tuple[str, ...] = (
 """The columns of :func:`ope_estimates` (and ``ope.csv``)."""
 
 
+_NOT_ESTIMATED: dict[str, Any] = {
+    "policy_match": np.nan, "fqe_value": np.nan, "fqe_per_step": np.nan,
+    "fqe_support": np.nan, "fqe_init_support": np.nan, "fqe_method": "not estimated: own levels",
+    "wis_value": np.nan, "wis_per_step": np.nan, "wis_ess": np.nan, "wis_n_followed": np.nan}
+"""The estimates of a policy left out: one that acts on its run's own action levels
+(:mod:`vdmadrl.sim.levels`), whose greedy levels are not the logged ones."""
+
+
 class _LoggedDoses:
     """The recorded clinicians as a target policy: at a logged ``(s, l)`` the logged level.
 
@@ -154,8 +162,15 @@ def _department_rows(train: Any, test: Any, n_levels: int, policies: Sequence[An
              **estimate(_LoggedDoses(test.state, test.last_actions, test.actions), onehot)}]
     for policy in policies:
         t0 = time.perf_counter()
-        rows.append({**_policy_labels(policy), **common,
-                     **estimate(target(policy), mu)})
+        if getattr(policy, "levels", None) is not None:
+            # its levels are not the logged ones: no row of its own actions to compare with
+            log.warning("OPE of %s: left out (NaN row): it acts on the run's own action "
+                        "levels, not the simulator's that the logged doses are mapped to",
+                        policy.meta.name)
+            rows.append({**_policy_labels(policy), **common, **_NOT_ESTIMATED})
+        else:
+            rows.append({**_policy_labels(policy), **common,
+                         **estimate(target(policy), mu)})
         log.info("OPE of %s: %.2f s", policy.meta.name, time.perf_counter() - t0)
         done += 1
         if progress is not None:
@@ -180,7 +195,12 @@ def ope_estimates(dataset: pd.DataFrame, sim: Any, policies: Sequence[Any], *, s
             (:class:`~vdmadrl.eval.policies.GreedyAgentPolicy`). A run trained with extra
             agent inputs (its ``inputs``) acts on its own observations of the logged rows
             (:func:`~vdmadrl.eval.ope.logged.on_own_observations`); the behaviour model and
-            the FQE partition stay on the logged encoded state, shared by every policy.
+            the FQE partition stay on the logged encoded state, shared by every policy. A
+            policy with its run's own action levels (``policy.levels``,
+            :mod:`vdmadrl.sim.levels`) is not estimated: its row has NaN estimates (and a
+            logged warning), because the logged actions are the simulator's levels and
+            mapping its doses onto them, and the logged previous levels onto its own, would
+            estimate another policy.
         seed: the forest's seed is ``child_seed(seed, "ope/fqe")``; the behaviour model is
             deterministic.
         n_trees, min_samples_leaf: FQE's extra-trees averager. The default 100 trees: on
