@@ -27,6 +27,8 @@ BAD = [
     (LearnerConfig, "lr", 0.0), (LearnerConfig, "adam_eps", -1e-8),
     (LearnerConfig, "gamma", 1.5), (LearnerConfig, "rmsprop_alpha", 2.0),
     (LearnerConfig, "cql_alpha", -0.1), (LearnerConfig, "max_joint_actions", 0),
+    (LearnerConfig, "bcq_threshold", 1.5), (LearnerConfig, "bcq_threshold", -0.1),
+    (LearnerConfig, "bcq_hidden", (0,)),
     (OnlineConfig, "batch_size", 0), (OnlineConfig, "n_epochs", 0),
     (OnlineConfig, "updates_per_case", -1), (OnlineConfig, "epsilon_start", 1.5),
     (OnlineConfig, "epsilon_decay", math.nan),

@@ -78,6 +78,14 @@ class LearnerConfig:
     paper's plain TD loss."""
     max_joint_actions: int = 4096
     """Guard for enumerating the K**N joint actions (CQL penalty, joint Q tables)."""
+    bcq_threshold: float | None = None
+    """Discrete BCQ (Fujimoto et al. 2019, "Benchmarking batch deep RL algorithms on Atari"):
+    tau in [0, 1]. A behaviour model per agent, pi_b(u_i | s), learns the recorded actions by
+    cross-entropy; only levels with ``pi_b(u|s) / max_u pi_b(u|s) >= tau`` may be chosen by
+    the TD target's argmax and by :meth:`~vdmadrl.marl.learner.Learner.greedy_actions`.
+    None: no behaviour model, the paper's learner (0 trains one but filters nothing)."""
+    bcq_hidden: tuple[int, ...] = (64,)
+    """Hidden widths of each agent's behaviour model (ReLU; used when bcq_threshold is set)."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.gamma <= 1.0:
@@ -103,6 +111,10 @@ class LearnerConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if any(h < 1 for h in self.agent_hidden):
             raise ValueError(f"agent_hidden widths must be >= 1, got {self.agent_hidden}")
+        if self.bcq_threshold is not None and not 0.0 <= self.bcq_threshold <= 1.0:
+            raise ValueError(f"bcq_threshold must be in [0, 1] or None, got {self.bcq_threshold}")
+        if any(h < 1 for h in self.bcq_hidden):
+            raise ValueError(f"bcq_hidden must have widths >= 1, got {self.bcq_hidden}")
         if self.n_actions_per_agent is not None and any(k < 1 for k in self.n_actions_per_agent):
             raise ValueError(f"n_actions_per_agent must be >= 1, got {self.n_actions_per_agent}")
 

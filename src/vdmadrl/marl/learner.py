@@ -13,7 +13,15 @@ select the loss terms; nothing here branches on a mixer's name:
 * ``has_state_value`` (QTRAN): the output is Q_jt; add ``L_opt`` and ``L_nopt`` (Q_jt detached
   inside), which are the only terms that train the agents and V_jt;
 * ``cql_alpha > 0``: add the joint CQL penalty over all ``K**N`` joint actions (and on Q* when
-  the mixer has one).
+  the mixer has one);
+* ``bcq_threshold`` set (discrete BCQ, Fujimoto et al. 2019): a behaviour model per agent
+  (:class:`~vdmadrl.marl.networks.AgentQNetworks` with logits for outputs) learns the recorded
+  actions by cross-entropy, with its own optimiser and clip so the Q update is untouched; the
+  argmax that picks ``u'`` in the target, and :meth:`Learner.greedy_actions`, only range over
+  the levels with ``pi_b(u|s) / max_u pi_b(u|s) >= tau`` (:meth:`Learner.support`). The
+  per-agent maxima that define Q_tot (QPLEX's ``max_agent_qs``) and the mixers' own greedy
+  actions at ``s`` (WQMIX's weights, QTRAN's ``L_opt``) stay unfiltered: they are part of
+  the mixer's definition of Q_tot, not of the policy.
 
 Then Adam (or RMSprop), grad-norm clip over all trained parameters, and a hard target copy
 every ``target_update_interval`` gradient steps or Polyak averaging with ``target_tau``.
@@ -22,6 +30,7 @@ every ``target_update_interval`` gradient steps or Polyak averaging with ``targe
 from __future__ import annotations
 
 import copy
+import math
 from pathlib import Path
 from typing import Any
 
@@ -93,11 +102,43 @@ class Learner:
                                                  foreach=True)
         self.n_updates = 0
         self._joint: torch.Tensor | None = None
+        self.behaviour: AgentQNetworks | None = None
+        self.behaviour_optimizer: torch.optim.Optimizer | None = None
+        if config.bcq_threshold is not None:  # after the Q nets: their init is unchanged
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(seed + 1)
+                self.behaviour = AgentQNetworks(n_agents, state_dim, n_actions,
+                                                hidden=config.bcq_hidden,
+                                                share_params=config.share_agent_params)
+            self.behaviour_optimizer = torch.optim.Adam(self.behaviour.parameters(), lr=config.lr,
+                                                        eps=config.adam_eps, foreach=True)
 
     # ------------------------------------------------------------------ acting
-    def _masked(self, q: torch.Tensor) -> torch.Tensor:
-        """``q (B, N, K)`` with unavailable (padded) levels at -inf, for max/argmax."""
-        return q.masked_fill(~self.avail_actions, float("-inf"))
+    def _masked(self, q: torch.Tensor, allowed: torch.Tensor | None = None) -> torch.Tensor:
+        """``q (B, N, K)`` with unavailable (padded) levels, and those outside ``allowed
+        (B, N, K)`` when given, at -inf, for max/argmax."""
+        keep = self.avail_actions if allowed is None else self.avail_actions & allowed
+        return q.masked_fill(~keep, float("-inf"))
+
+    def behaviour_logits(self, state: torch.Tensor, last_actions: torch.Tensor) -> torch.Tensor:
+        """Behaviour model's logits ``(B, S), (B, N) -> (B, N, K)``, padded levels at -inf
+        (``log_softmax`` of them is ``log pi_b(u_i | s)``)."""
+        if self.behaviour is None:
+            raise ValueError("this learner has no behaviour model (LearnerConfig.bcq_threshold is None)")
+        return self._masked(self.behaviour(state, last_actions))
+
+    @torch.no_grad()
+    def support(self, state: torch.Tensor, last_actions: torch.Tensor) -> torch.Tensor | None:
+        """BCQ's allowed levels ``(B, N, K)`` bool: ``pi_b(u|s) / max_u pi_b(u|s) >= tau``,
+        computed as ``logit_u - max_u logit_u >= log tau`` (the softmax normaliser cancels;
+        tau = 0 allows every available level). Each agent's most likely level is always
+        allowed; padded levels never are. None when BCQ is off."""
+        tau = self.config.bcq_threshold
+        if tau is None:
+            return None
+        logits = self.behaviour_logits(state, last_actions)
+        log_tau = math.log(tau) if tau > 0 else float("-inf")
+        return ((logits - logits.max(dim=-1, keepdim=True).values) >= log_tau) & self.avail_actions
 
     def agent_qs(self, state: torch.Tensor, last_actions: torch.Tensor, *,
                  target: bool = False) -> torch.Tensor:
@@ -106,8 +147,10 @@ class Learner:
 
     @torch.no_grad()
     def greedy_actions(self, state: torch.Tensor, last_actions: torch.Tensor) -> torch.Tensor:
-        """Decentralised greedy actions: each agent's argmax over its available levels, ``(B, N)``."""
-        return self._masked(self.agents(state, last_actions)).argmax(dim=-1)
+        """Decentralised greedy actions: each agent's argmax over its available levels (and,
+        with BCQ, over its supported levels only, :meth:`support`), ``(B, N)``."""
+        q = self.agents(state, last_actions)
+        return self._masked(q, self.support(state, last_actions)).argmax(dim=-1)
 
     # ------------------------------------------------------------------ joint tables
     def joint_actions(self) -> torch.Tensor:
@@ -173,7 +216,9 @@ class Learner:
 
         Metrics: ``loss`` (total), ``td_loss``, ``q_tot_mean``, ``target_mean``,
         ``td_abs_mean``, ``grad_norm`` (before clipping), plus ``central_loss`` and
-        ``weight_mean`` (WQMIX), ``opt_loss`` and ``nopt_loss`` (QTRAN), ``cql_penalty``.
+        ``weight_mean`` (WQMIX), ``opt_loss`` and ``nopt_loss`` (QTRAN), ``cql_penalty``,
+        ``bcq_loss`` (the behaviour model's cross-entropy, before its step) and
+        ``bcq_support`` (mean fraction of the available levels allowed at ``s'``).
         """
         self._check_batch(batch)
         cfg, cls = self.config, self.mixer_cls
@@ -186,7 +231,8 @@ class Learner:
         with torch.no_grad():
             q2_target = self.target_agents(s2, a)                    # agents' input at t+1: u_t
             q2_select = self.agents(s2, a) if cfg.double_q else q2_target
-            greedy_next = self._masked(q2_select).argmax(dim=-1)
+            allowed_next = self.support(s2, a)                       # None without BCQ
+            greedy_next = self._masked(q2_select, allowed_next).argmax(dim=-1)
             if cls.has_central_q:
                 next_value = self.target_mixer.central_q(s2, a, greedy_next)
             else:
@@ -235,6 +281,8 @@ class Learner:
         self.optimizer.step()
         self.n_updates += 1
         self._update_targets()
+        if self.behaviour is not None:
+            metrics.update(self._update_behaviour(s, la, a, mask, allowed_next))
 
         out = {"loss": float(loss.detach()), "td_loss": float(td.detach()),
                "q_tot_mean": float(losses.masked_mean(q_tot.detach(), mask)),
@@ -243,6 +291,22 @@ class Learner:
                "grad_norm": float(grad_norm)}
         out.update({k: float(v.detach()) for k, v in metrics.items()})
         return out
+
+    def _update_behaviour(self, s: torch.Tensor, la: torch.Tensor, a: torch.Tensor,
+                          mask: torch.Tensor | None,
+                          allowed_next: torch.Tensor) -> dict[str, torch.Tensor]:
+        """One cross-entropy step of the behaviour model on the recorded actions ``a (B, N)``:
+        ``mean_b sum_i -log pi_b(a_i | s)`` (masked mean over samples)."""
+        assert self.behaviour is not None and self.behaviour_optimizer is not None
+        logp = torch.log_softmax(self.behaviour_logits(s, la), dim=-1)      # (B, N, K)
+        nll = -logp.gather(2, a.unsqueeze(2)).squeeze(2).sum(dim=1)         # (B,)
+        bc_loss = losses.masked_mean(nll, mask)
+        self.behaviour_optimizer.zero_grad(set_to_none=True)
+        bc_loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.behaviour.parameters(), self.config.grad_clip_norm)
+        self.behaviour_optimizer.step()
+        frac = allowed_next.sum(dim=(1, 2)).to(s.dtype) / self.avail_actions.sum()
+        return {"bcq_loss": bc_loss, "bcq_support": losses.masked_mean(frac, mask)}
 
     @torch.no_grad()
     def _update_targets(self) -> None:
@@ -276,6 +340,9 @@ class Learner:
             "target_mixer": self.target_mixer.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "n_updates": self.n_updates,
+            **({} if self.behaviour is None else {
+                "behaviour": self.behaviour.state_dict(),
+                "behaviour_optimizer": self.behaviour_optimizer.state_dict()}),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -288,11 +355,17 @@ class Learner:
         if state["config"]["mixer"] != self.config.mixer:
             raise ValueError(f"checkpoint mixer {state['config']['mixer']!r} differs from "
                              f"{self.config.mixer!r}")
+        if (self.behaviour is None) != ("behaviour" not in state):
+            raise ValueError("checkpoint and learner differ in having a BCQ behaviour model "
+                             "(LearnerConfig.bcq_threshold)")
         self.agents.load_state_dict(state["agents"])
         self.mixer.load_state_dict(state["mixer"])
         self.target_agents.load_state_dict(state["target_agents"])
         self.target_mixer.load_state_dict(state["target_mixer"])
         self.optimizer.load_state_dict(state["optimizer"])
+        if self.behaviour is not None:
+            self.behaviour.load_state_dict(state["behaviour"])
+            self.behaviour_optimizer.load_state_dict(state["behaviour_optimizer"])
         self.n_updates = int(state["n_updates"])
 
     def save(self, path: str | Path) -> None:
