@@ -114,7 +114,7 @@ class LearnerConfig:
         if self.bcq_threshold is not None and not 0.0 <= self.bcq_threshold <= 1.0:
             raise ValueError(f"bcq_threshold must be in [0, 1] or None, got {self.bcq_threshold}")
         if any(h < 1 for h in self.bcq_hidden):
-            raise ValueError(f"bcq_hidden must have widths >= 1, got {self.bcq_hidden}")
+            raise ValueError(f"bcq_hidden must be widths >= 1, got {self.bcq_hidden}")
         if self.n_actions_per_agent is not None and any(k < 1 for k in self.n_actions_per_agent):
             raise ValueError(f"n_actions_per_agent must be >= 1, got {self.n_actions_per_agent}")
 
