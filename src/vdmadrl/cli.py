@@ -343,6 +343,36 @@ def train_cmd(
     typer.echo(f"{res.n_updates} updates, {res.env_steps} env steps; run: {out}")
 
 
+@app.command("train-reference")
+@_user_errors
+def train_reference_cmd(
+    data: Annotated[Path, typer.Option(help="dataset from `vdmadrl data prepare`")],
+    sim: Annotated[Path, typer.Option(help="simulator folder from `vdmadrl sim fit`")],
+    algo: Annotated[str, typer.Option(help="d3rlpy learner over the joint action: dqn | "
+                                           "double_dqn | cql")] = "cql",
+    seed: Annotated[int, typer.Option(help="seed of the run")] = 0,
+    out: Annotated[Path, typer.Option(help="run folder")] = Path("reference"),
+    n_steps: Annotated[int | None, typer.Option(
+        help="gradient steps (default: ReferenceConfig's, 20000)")] = None,
+    log_every: Annotated[int | None, typer.Option(
+        help="steps per metrics.csv row (default: ReferenceConfig's, 1000)")] = None,
+) -> None:
+    """Offline reference: one d3rlpy learner over all (propofol, remifentanil) level pairs,
+    on the same training transitions as `train --mode offline`; `evaluate --run OUT` reads it."""
+    from vdmadrl.io import check_writable
+    from vdmadrl.marl.reference import ReferenceConfig, train_reference
+
+    _at_least(1, n_steps=n_steps, log_every=log_every)
+    _at_least(0, seed=seed)
+    check_writable(out, folder=True)
+    cfg = ReferenceConfig(algo=algo, **({} if n_steps is None else {"n_steps": n_steps}),
+                          **({} if log_every is None else {"log_every": log_every}))
+    with _progress(f"d3rlpy {algo}", unit="update") as bar:
+        train_reference(data, sim, out, algo=algo, seed=seed, config=cfg,
+                        progress=lambda done, total, info: bar(done, total))
+    typer.echo(f"{cfg.n_steps} updates; run: {out}")
+
+
 @app.command("evaluate")
 @_user_errors
 def evaluate_cmd(

@@ -106,8 +106,9 @@ def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str 
     from vdmadrl.data.dataset import load_dataset
     from vdmadrl.eval.metrics import case_metrics
     from vdmadrl.eval.ope import ope_estimates
-    from vdmadrl.eval.policies import ClinicianAdapter, GreedyAgentPolicy, PIDConfig, PIDPolicy
+    from vdmadrl.eval.policies import ClinicianAdapter, PIDConfig, PIDPolicy
     from vdmadrl.eval.rollout import evaluate_policies
+    from vdmadrl.marl.reference import run_policy
     from vdmadrl.sim.dynamics import TruePatientDynamics
     from vdmadrl.sim.env import BatchedAnesthesiaEnv, CaseTable
     from vdmadrl.sim.simulator import load_simulator
@@ -131,7 +132,7 @@ def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str 
         return BatchedAnesthesiaEnv(dynamics, cases, sim.encoder, sim.levels, batch_size=1)
 
     envs = {"learned": env(sim.dynamics())}
-    agents = [GreedyAgentPolicy.from_run(d) for d in run_dirs]
+    agents = [run_policy(d) for d in run_dirs]  # trained agents, or a d3rlpy reference
     policies = list(agents)
     pid = PIDConfig(rftn_ml_per_ppf_ml=PIDPolicy.ratio_from_dataset(df[df["split"] == "train"]))
     policies.append(PIDPolicy(pid))

@@ -1,0 +1,491 @@
+"""An outside reference for offline training: d3rlpy's single-agent learners over the joint action.
+
+The multi-agent learners decompose Q_tot over two agents; the reference does not: one
+d3rlpy Q network scores all ``K**2`` (propofol, remifentanil) level pairs as one discrete
+action (row-major, propofol slowest, the order of
+:func:`vdmadrl.marl.losses.joint_actions` and :func:`vdmadrl.eval.ope.logged.joint_index`).
+It learns from the same offline transitions, with the same inputs as the agents: the
+encoded state plus a one-hot of each drug's previous level (all zeros before the first),
+so a difference between the two is the decomposition and the implementation, not the data.
+
+Algorithms (:data:`ALGOS`), all from d3rlpy (Seno & Imai 2022, JMLR 23(315)):
+
+* ``"dqn"``: DQN (Mnih et al. 2015), target ``r + gamma max_u Q_target(s', u)``;
+* ``"double_dqn"``: Double DQN (van Hasselt et al. 2016), the target of this package's
+  learners;
+* ``"cql"``: discrete CQL (Kumar et al. 2020), Double DQN plus
+  ``alpha (logsumexp_u Q(s, u) - Q(s, u_data))``, the single-agent form of
+  ``LearnerConfig.cql_alpha``.
+
+A run folder (:func:`train_reference`, ``vdmadrl train-reference``) holds ``config.json``
+(``kind: "d3rlpy_reference"``, the resolved :class:`ReferenceConfig`, the dimensions),
+``d3rlpy.json`` (d3rlpy's own config with the shapes), ``model.pt`` (the network and
+optimiser state dicts, read back with ``torch.load(weights_only=True)``; d3rlpy's pickled
+``.d3`` format is not used), ``metrics.csv`` (one row per ``log_every`` steps: d3rlpy's mean
+losses) and ``inputs.json`` (data and simulator, as for every training run). The
+evaluation loads it as a :class:`ReferencePolicy` (:func:`run_policy` picks the class from
+the folder), labelled mixer ``"d3rlpy_<algo>"``, mode ``"offline"``.
+
+Randomness: d3rlpy draws from the global ``random``, ``numpy`` and ``torch`` generators
+(``d3rlpy.seed``); :func:`fit_reference` seeds them with the run's seed and puts their
+previous states back afterwards, so a run is reproducible and leaves the caller's
+generators as they were.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import io
+import json
+import random
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from vdmadrl.eval.ope.logged import joint_index
+from vdmadrl.io import atomic_path, damaged, write_json, write_text
+
+__all__ = [
+    "ALGOS",
+    "ReferenceConfig",
+    "ReferencePolicy",
+    "fit_reference",
+    "is_reference_run",
+    "joint_index",
+    "joint_levels",
+    "mdp_dataset",
+    "reference_observation",
+    "run_policy",
+    "train_reference",
+]
+
+ALGOS: dict[str, str] = {"dqn": "DQNConfig", "double_dqn": "DoubleDQNConfig",
+                         "cql": "DiscreteCQLConfig"}
+"""Algorithm key -> d3rlpy config class."""
+
+KIND = "d3rlpy_reference"
+"""``config.json``'s ``kind`` of a reference run."""
+
+CONFIG_FILE, D3RLPY_FILE, MODEL_FILE, METRICS_FILE = "config.json", "d3rlpy.json", "model.pt", "metrics.csv"
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    """A d3rlpy reference run. The defaults match :class:`~vdmadrl.marl.config.LearnerConfig`
+    and :class:`~vdmadrl.marl.config.OfflineConfig` where the two have the same knob."""
+
+    algo: str = "cql"
+    """One of :data:`ALGOS`."""
+    n_steps: int = 20_000
+    """Gradient steps."""
+    batch_size: int = 128
+    """Transitions per gradient step (d3rlpy samples uniformly with replacement)."""
+    learning_rate: float = 5e-4
+    """Adam step size."""
+    gamma: float = 0.99
+    """Discount per 30-s step."""
+    target_update_interval: int = 200
+    """Hard target copy every this many gradient steps."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden widths of the Q network's MLP encoder (ReLU)."""
+    grad_clip_norm: float | None = 10.0
+    """L2 norm clip of the gradients (None: none, d3rlpy's default)."""
+    cql_alpha: float = 1.0
+    """``"cql"``: weight of the conservative penalty (d3rlpy's default, Kumar et al.'s)."""
+    log_every: int = 1000
+    """Steps per d3rlpy epoch: one ``metrics.csv`` row each (``min(log_every, n_steps)``
+    must divide ``n_steps``)."""
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo must be one of {sorted(ALGOS)}, got {self.algo!r}")
+        for name in ("n_steps", "batch_size", "target_update_interval", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {self.gamma}")
+        if self.grad_clip_norm is not None and not self.grad_clip_norm > 0:
+            raise ValueError(f"grad_clip_norm must be > 0 or None, got {self.grad_clip_norm}")
+        if not self.cql_alpha >= 0:
+            raise ValueError(f"cql_alpha must be >= 0, got {self.cql_alpha}")
+        if any(h < 1 for h in self.hidden) or not self.hidden:
+            raise ValueError(f"hidden must be widths >= 1, got {self.hidden}")
+        if self.n_steps % self.steps_per_epoch:
+            raise ValueError(f"n_steps must be a multiple of log_every={self.log_every}, "
+                             f"got {self.n_steps}")
+
+    @property
+    def steps_per_epoch(self) -> int:
+        return min(self.log_every, self.n_steps)
+
+
+# ---------------------------------------------------------------------------------------------
+# joint actions and observations
+# ---------------------------------------------------------------------------------------------
+
+
+def joint_levels(index: np.ndarray, n_levels: int, n_agents: int = 2) -> np.ndarray:
+    """Per-agent levels of joint indices, the inverse of :func:`joint_index`:
+    ``(M,) -> (M, n_agents)`` int64.
+
+    Example:
+        >>> joint_levels(np.array([0, 4, 5, 24]), 5).tolist()
+        [[0, 0], [0, 4], [1, 0], [4, 4]]
+    """
+    idx = np.asarray(index, dtype=np.int64)
+    if idx.ndim != 1:
+        raise ValueError(f"index must be (M,), got shape {idx.shape}")
+    if idx.size and (idx.min() < 0 or idx.max() >= n_levels**n_agents):
+        raise ValueError(f"joint indices must be in [0, {n_levels**n_agents - 1}], got "
+                         f"{idx.min()}..{idx.max()}")
+    return np.stack(np.unravel_index(idx, (n_levels,) * n_agents), axis=1).astype(np.int64)
+
+
+def reference_observation(state: np.ndarray, last_actions: np.ndarray, n_levels: int) -> np.ndarray:
+    """The reference's input: the agents' inputs side by side, ``(M, S), (M, N) -> (M, S +
+    N K)`` float32: the encoded state, then each agent's previous level one-hot (``-1``, no
+    previous action: all zeros; :func:`vdmadrl.marl.networks.one_hot_actions`)."""
+    state = np.asarray(state, dtype=np.float32)
+    last = np.asarray(last_actions, dtype=np.int64)
+    if state.ndim != 2 or last.ndim != 2 or len(state) != len(last):
+        raise ValueError(f"state must be (M, S) and last_actions (M, N), got {state.shape}, "
+                         f"{last.shape}")
+    if last.size and (last.min() < -1 or last.max() >= n_levels):
+        raise ValueError(f"last_actions must be in [-1, {n_levels - 1}]")
+    oh = (last[:, :, None] == np.arange(n_levels)).astype(np.float32)
+    return np.concatenate([state, oh.reshape(len(last), -1)], axis=1)
+
+
+def mdp_dataset(transitions: Any, n_levels: int) -> Any:
+    """A d3rlpy ``MDPDataset`` of the transitions, each its own episode (exact for any order
+    of the rows and for ``next_state`` that is not the next row's state):
+
+    * not terminated: two rows ``[o_t, o_{t+1}]``, a timeout at the second, so d3rlpy's
+      transition is ``(o_t, u_t, r_t, o_{t+1})`` and bootstraps from ``o_{t+1}`` (the end of a
+      recorded case is a time limit, as in :func:`vdmadrl.marl.losses.td_target`);
+    * terminated: one row ``[o_t]``, a terminal (no bootstrap).
+
+    ``o_{t+1}`` carries ``u_t`` as the previous action, as the agents' input at ``t+1``
+    does. The action space has all ``K**N`` joint actions, those the data lack included.
+
+    Args:
+        transitions: a :class:`~vdmadrl.marl.buffer.TransitionSet`.
+        n_levels: K.
+    """
+    _d3rlpy()
+    from d3rlpy.constants import ActionSpace
+    from d3rlpy.dataset import MDPDataset
+
+    a = transitions.arrays()
+    n_agents = int(a["actions"].shape[1])
+    if int(a["actions"].max()) >= n_levels:
+        raise ValueError(f"transitions contain level {int(a['actions'].max())} but n_levels is "
+                         f"{n_levels}")
+    obs = reference_observation(a["state"], a["last_actions"], n_levels)
+    next_obs = reference_observation(a["next_state"], a["actions"], n_levels)
+    u = joint_index(a["actions"], n_levels)
+    term = np.asarray(a["terminated"], dtype=bool)
+    rows = np.where(term, 1, 2)                    # rows per transition
+    start = np.concatenate([[0], np.cumsum(rows)[:-1]])
+    total = int(rows.sum())
+    observations = np.zeros((total, obs.shape[1]), np.float32)
+    actions = np.zeros((total, 1), np.int64)
+    rewards = np.zeros((total, 1), np.float32)
+    terminals = np.zeros(total, np.float32)
+    timeouts = np.zeros(total, np.float32)
+    observations[start], actions[start, 0] = obs, u
+    rewards[start, 0] = np.asarray(a["reward"], np.float32)
+    terminals[start[term]] = 1.0
+    nxt = start[~term] + 1
+    observations[nxt] = next_obs[~term]
+    timeouts[nxt] = 1.0
+    return MDPDataset(observations, actions, rewards, terminals, timeouts,
+                      action_space=ActionSpace.DISCRETE, action_size=n_levels**n_agents)
+
+
+# ---------------------------------------------------------------------------------------------
+# training
+# ---------------------------------------------------------------------------------------------
+
+
+def _d3rlpy() -> Any:
+    """``import d3rlpy``, quiet: without the notice its ``gym`` dependency prints on stderr,
+    and with d3rlpy's structlog console messages (which it configures at import) below
+    WARNING dropped."""
+    if not _QUIETED:
+        import logging
+
+        with contextlib.redirect_stderr(io.StringIO()):
+            import d3rlpy
+        import structlog
+
+        structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
+        _QUIETED.append(True)
+    import d3rlpy
+
+    return d3rlpy
+
+
+_QUIETED: list[bool] = []
+
+
+@contextlib.contextmanager
+def _seeded(seed: int) -> Iterator[None]:
+    """``d3rlpy.seed(seed)`` inside; the global random, numpy and torch states restored after."""
+    import torch
+
+    d3rlpy = _d3rlpy()
+    py, npy, th = random.getstate(), np.random.get_state(), torch.random.get_rng_state()  # noqa: NPY002
+    cudnn = torch.backends.cudnn.deterministic
+    try:
+        d3rlpy.seed(seed)
+        yield
+    finally:
+        random.setstate(py)
+        np.random.set_state(npy)  # noqa: NPY002 (d3rlpy samples from the global one)
+        torch.random.set_rng_state(th)
+        torch.backends.cudnn.deterministic = cudnn
+
+
+def _algo_config(config: ReferenceConfig) -> Any:
+    d3rlpy = _d3rlpy()
+    from d3rlpy.models.encoders import VectorEncoderFactory
+    from d3rlpy.optimizers import AdamFactory
+
+    kwargs: dict[str, Any] = {
+        "batch_size": config.batch_size, "learning_rate": config.learning_rate,
+        "gamma": config.gamma, "target_update_interval": config.target_update_interval,
+        "encoder_factory": VectorEncoderFactory(hidden_units=list(config.hidden)),
+        "optim_factory": AdamFactory(clip_grad_norm=config.grad_clip_norm),
+    }
+    if config.algo == "cql":
+        kwargs["alpha"] = config.cql_alpha
+    return getattr(d3rlpy.algos, ALGOS[config.algo])(**kwargs)
+
+
+def fit_reference(transitions: Any, n_levels: int, config: ReferenceConfig, *, seed: int,
+                  on_epoch: Callable[[int, dict[str, float]], None] | None = None) -> Any:
+    """Train a d3rlpy learner on ``transitions`` (no files).
+
+    Args:
+        transitions: a :class:`~vdmadrl.marl.buffer.TransitionSet`.
+        n_levels: K (levels absent from the data still exist).
+        config: the run's settings.
+        seed: seeds d3rlpy's initialisation and sampling (see the module docstring).
+        on_epoch: ``on_epoch(steps_done, mean_losses)`` after every ``log_every`` steps.
+    Returns:
+        The fitted d3rlpy algorithm (``predict(obs)`` gives joint indices).
+    """
+    _d3rlpy()
+    from d3rlpy.logging import NoopAdapterFactory
+
+    with _seeded(seed):
+        dataset = mdp_dataset(transitions, n_levels)
+        algo = _algo_config(config).create(device="cpu:0")
+        for epoch, metrics in algo.fitter(dataset, n_steps=config.n_steps,
+                                          n_steps_per_epoch=config.steps_per_epoch,
+                                          logger_adapter=NoopAdapterFactory(),
+                                          show_progress=False, with_timestamp=False):
+            if on_epoch is not None:
+                on_epoch(epoch * config.steps_per_epoch,
+                         {k: float(v) for k, v in metrics.items()})
+    return algo
+
+
+def _save(algo: Any, out: Path) -> None:
+    _d3rlpy()
+    from d3rlpy.base import LearnableConfigWithShape
+
+    shaped = LearnableConfigWithShape(observation_shape=algo.impl.observation_shape,
+                                      action_size=algo.impl.action_size, config=algo.config)
+    write_text(out / D3RLPY_FILE, shaped.serialize())
+    with atomic_path(out / MODEL_FILE) as tmp:
+        algo.save_model(str(tmp))
+
+
+def _load(run_dir: Path) -> Any:
+    """The fitted algorithm of a run folder; a damaged file is a ValueError naming it."""
+    import pickle
+
+    _d3rlpy()
+    from d3rlpy.base import LearnableConfigWithShape
+
+    bad = (KeyError, TypeError, ValueError, RuntimeError, EOFError, pickle.UnpicklingError)
+    try:
+        shaped = LearnableConfigWithShape.deserialize((run_dir / D3RLPY_FILE).read_text())
+        algo = shaped.create(device="cpu:0")
+    except bad as exc:
+        raise damaged(run_dir / D3RLPY_FILE, "d3rlpy reference config", exc) from None
+    try:
+        algo.load_model(str(run_dir / MODEL_FILE))  # torch.load, weights_only by default
+    except bad as exc:
+        raise damaged(run_dir / MODEL_FILE, "d3rlpy reference model", exc) from None
+    return algo
+
+
+def train_reference(data: str | Path, sim_dir: str | Path, out: str | Path, *,
+                    algo: Literal["dqn", "double_dqn", "cql"] | str = "cql", seed: int = 0,
+                    n_steps: int | None = None, config: ReferenceConfig | None = None,
+                    progress: Callable[[int, int, dict], None] | None = None) -> Path:
+    """`vdmadrl train-reference`: one d3rlpy learner on a dataset's training transitions.
+
+    The transitions are the offline mode's (:func:`vdmadrl.sim.training.training_transitions`
+    with the paper's defaults: the simulator's levels, state encoding and reward), so the
+    reference and ``vdmadrl train --mode offline`` learn from the same numbers.
+
+    Args:
+        data: the dataset (Parquet).
+        sim_dir: a simulator folder from `vdmadrl sim fit`.
+        out: the run folder (created; an earlier run there is refused).
+        algo, n_steps: replace those of ``config``.
+        seed: the run's seed.
+        config: the other settings (default :class:`ReferenceConfig`).
+        progress: ``progress(steps_done, n_steps, mean_losses)`` every ``log_every`` steps.
+    Returns:
+        ``out``.
+    """
+    import torch
+
+    from vdmadrl.data.dataset import load_dataset
+    from vdmadrl.marl.buffer import TransitionSet
+    from vdmadrl.marl.config import TrainConfig
+    from vdmadrl.sim.simulator import load_simulator
+    from vdmadrl.sim.training import run_levels, training_transitions
+
+    if seed < 0:
+        raise ValueError(f"seed must be >= 0, got {seed}")
+    base = config or ReferenceConfig()
+    cfg = dataclasses.replace(base, algo=algo, **({} if n_steps is None else {"n_steps": n_steps}))
+    out = Path(out)
+    if (out / MODEL_FILE).exists() or (out / METRICS_FILE).exists():
+        raise ValueError(f"{out} already holds a run; choose another out")
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(1)
+    train = load_dataset(data, split="train")
+    sim = load_simulator(sim_dir)
+    run_cfg = TrainConfig(mode="offline", seed=seed)
+    ts = TransitionSet.from_transitions(training_transitions(sim, train, run_cfg))
+    n_levels = run_levels(sim, train, run_cfg).n_levels
+    write_json(out / CONFIG_FILE, {
+        "kind": KIND, "mode": "offline", "seed": seed, "mixer": f"d3rlpy_{cfg.algo}",
+        "n_levels": n_levels, "n_agents": ts.n_agents, "state_dim": ts.state_dim,
+        "n_transitions": len(ts), "d3rlpy_version": _d3rlpy().__version__,
+        "reference": json.loads(json.dumps(dataclasses.asdict(cfg))),
+    }, indent=2)
+    with (out / METRICS_FILE).open("w", newline="") as fh:
+        writer: csv.DictWriter | None = None
+
+        def on_epoch(step: int, losses: dict[str, float]) -> None:
+            nonlocal writer
+            row = {"update": step, **losses}
+            if writer is None:
+                writer = csv.DictWriter(fh, fieldnames=list(row))
+                writer.writeheader()
+            writer.writerow(row)
+            fh.flush()
+            if progress is not None:
+                progress(step, cfg.n_steps, losses)
+
+        fitted = fit_reference(ts, n_levels, cfg, seed=seed, on_epoch=on_epoch)
+    _save(fitted, out)
+    write_json(out / "inputs.json", {"data": str(data), "sim": str(sim_dir), "replicate": seed})
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# evaluation
+# ---------------------------------------------------------------------------------------------
+
+
+def is_reference_run(run_dir: str | Path) -> bool:
+    """Whether ``run_dir/config.json`` is a reference run's (:func:`train_reference`)."""
+    path = Path(run_dir) / CONFIG_FILE
+    if not path.exists():
+        return False
+    cfg = json.loads(path.read_text())
+    return isinstance(cfg, dict) and cfg.get("kind") == KIND
+
+
+class ReferencePolicy:
+    """A fitted reference as an evaluation :class:`~vdmadrl.eval.policies.Policy`: the greedy
+    joint action of the d3rlpy Q network, split into the two drugs' levels (``"levels"``).
+
+    Args:
+        algo: a fitted d3rlpy discrete Q-learning algorithm (``predict(obs) -> (B,)``).
+        n_levels: K.
+        meta: its labels.
+
+    It also has :meth:`greedy_actions` (torch in and out, like
+    :meth:`~vdmadrl.marl.learner.Learner.greedy_actions`), which is what the off-policy
+    estimates call.
+    """
+
+    output: Literal["levels", "ml"] = "levels"
+
+    def __init__(self, algo: Any, n_levels: int, meta: Any) -> None:
+        self.algo = algo
+        self.n_levels = int(n_levels)
+        self.meta = meta
+
+    @classmethod
+    def from_run(cls, run_dir: str | Path, *, name: str | None = None) -> ReferencePolicy:
+        """Load a :func:`train_reference` folder, labelled ``"d3rlpy_<algo>/offline/seed<s>"``
+        (the seed: the replicate of ``inputs.json`` when there is one)."""
+        from vdmadrl.eval.policies import PolicyMeta
+
+        run_dir = Path(run_dir)
+        for f in (CONFIG_FILE, D3RLPY_FILE, MODEL_FILE):
+            if not (run_dir / f).exists():
+                raise FileNotFoundError(f"{run_dir / f} does not exist; is {run_dir} a finished "
+                                        "reference run?")
+        if not is_reference_run(run_dir):
+            raise ValueError(f"{run_dir / CONFIG_FILE} is not a reference run's (kind {KIND!r})")
+        cfg = json.loads((run_dir / CONFIG_FILE).read_text())
+        seed = int(cfg["seed"])
+        inputs = run_dir / "inputs.json"
+        if inputs.exists():
+            seed = int(json.loads(inputs.read_text()).get("replicate", seed))
+        mixer = cfg["mixer"]
+        meta = PolicyMeta(name or f"{mixer}/offline/seed{seed}", mixer=mixer, mode="offline",
+                          seed=seed)
+        return cls(_load(run_dir), int(cfg["n_levels"]), meta)
+
+    def joint_greedy(self, state: np.ndarray, last_actions: np.ndarray) -> np.ndarray:
+        """Greedy joint indices ``(B, S), (B, N) -> (B,)``."""
+        obs = reference_observation(state, last_actions, self.n_levels)
+        return np.asarray(self.algo.predict(obs), dtype=np.int64).reshape(-1)
+
+    def levels(self, state: np.ndarray, last_actions: np.ndarray) -> np.ndarray:
+        """Greedy levels ``(B, S), (B, N) -> (B, N)`` int64."""
+        n_agents = np.asarray(last_actions).shape[1]
+        return joint_levels(self.joint_greedy(state, last_actions), self.n_levels, n_agents)
+
+    def greedy_actions(self, state: Any, last_actions: Any) -> Any:
+        """:meth:`levels` on torch tensors (the Learner's signature)."""
+        import torch
+
+        a = self.levels(state.detach().cpu().numpy(), last_actions.detach().cpu().numpy())
+        return torch.from_numpy(a)
+
+    def reset(self, obs: Any) -> None:
+        pass
+
+    def act(self, obs: Any) -> np.ndarray:
+        return self.levels(obs.state, obs.last_actions)
+
+
+def run_policy(run_dir: str | Path) -> Any:
+    """The evaluation policy of a training folder: a :class:`ReferencePolicy` for a reference
+    run, else :meth:`vdmadrl.eval.policies.GreedyAgentPolicy.from_run`."""
+    if is_reference_run(run_dir):
+        return ReferencePolicy.from_run(run_dir)
+    from vdmadrl.eval.policies import GreedyAgentPolicy
+
+    return GreedyAgentPolicy.from_run(run_dir)
