@@ -161,7 +161,7 @@ def test_a_reloaded_run_predicts_what_it_was_trained_to(toy_run, tmp_path):
     a, b = ReferencePolicy.from_run(run), ReferencePolicy.from_run(again)
     s = np.random.default_rng(1).standard_normal((32, a.algo.impl.observation_shape[0] - 2 * 3))
     last = np.random.default_rng(2).integers(-1, 3, (32, 2))
-    assert np.array_equal(a.levels(s, last), b.levels(s, last))
+    assert np.array_equal(a.greedy_levels(s, last), b.greedy_levels(s, last))
     with pytest.raises(ValueError, match="already holds a run"):
         train_reference(data, sim, run, algo="cql", seed=3, config=cfg)
 

@@ -462,23 +462,23 @@ class ReferencePolicy:
         obs = reference_observation(state, last_actions, self.n_levels)
         return np.asarray(self.algo.predict(obs), dtype=np.int64).reshape(-1)
 
-    def levels(self, state: np.ndarray, last_actions: np.ndarray) -> np.ndarray:
+    def greedy_levels(self, state: np.ndarray, last_actions: np.ndarray) -> np.ndarray:
         """Greedy levels ``(B, S), (B, N) -> (B, N)`` int64."""
         n_agents = np.asarray(last_actions).shape[1]
         return joint_levels(self.joint_greedy(state, last_actions), self.n_levels, n_agents)
 
     def greedy_actions(self, state: Any, last_actions: Any) -> Any:
-        """:meth:`levels` on torch tensors (the Learner's signature)."""
+        """:meth:`greedy_levels` on torch tensors (the Learner's signature)."""
         import torch
 
-        a = self.levels(state.detach().cpu().numpy(), last_actions.detach().cpu().numpy())
+        a = self.greedy_levels(state.detach().cpu().numpy(), last_actions.detach().cpu().numpy())
         return torch.from_numpy(a)
 
     def reset(self, obs: Any) -> None:
         pass
 
     def act(self, obs: Any) -> np.ndarray:
-        return self.levels(obs.state, obs.last_actions)
+        return self.greedy_levels(obs.state, obs.last_actions)
 
 
 def run_policy(run_dir: str | Path) -> Any:
