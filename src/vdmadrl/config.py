@@ -129,22 +129,30 @@ class ReproduceConfig:
             raise ValueError(f"seeds must be >= 0, got {self.seeds!r}")
         self.variant_grid()  # every variant's settings must apply
 
-    def variant_grid(self) -> list[tuple[str, TrainConfig, tuple[str, ...]]]:
-        """``(name, train config, modes)`` of every variant; ``[("", train, modes)]`` without
-        variants (the plain grid)."""
+    def variant_grid(self) -> list[tuple[str, TrainConfig, tuple[str, ...], str]]:
+        """``(name, train config, modes, reference)`` of every variant; ``[("", train, modes,
+        "")]`` without variants (the plain grid). ``reference`` is a d3rlpy algorithm
+        (:mod:`vdmadrl.marl.reference`, offline only, one run per seed in place of the
+        mixers) or ``""``."""
         if not self.variants:
-            return [("", self.train, tuple(self.modes))]
+            return [("", self.train, tuple(self.modes), "")]
         grid = []
         for name, spec in self.variants.items():
             if not re.fullmatch(r"[a-z0-9_]+", name):
                 raise ValueError(f"variant name {name!r}: use lowercase letters, digits and _")
-            if not isinstance(spec, dict) or set(spec) - {"set", "modes"}:
-                raise ValueError(f"variant {name!r}: expected {{'set': [...], 'modes': [...]}}, "
-                                 f"got {spec!r}")
+            if not isinstance(spec, dict) or set(spec) - {"set", "modes", "reference"}:
+                raise ValueError(f"variant {name!r}: expected {{'set': [...], 'modes': [...], "
+                                 f"'reference': ALGO}}, got {spec!r}")
+            reference = str(spec.get("reference", ""))
+            if reference and reference not in ("dqn", "double_dqn", "cql"):
+                raise ValueError(f"variant {name!r}: reference must be dqn, double_dqn or cql, "
+                                 f"got {reference!r}")
             sets = spec.get("set", [])
             if isinstance(sets, str) or not all(isinstance(x, str) for x in sets):
                 raise ValueError(f"variant {name!r}: 'set' must be a list of PATH=VALUE strings")
             modes = tuple(m for m in spec.get("modes", self.modes) if m in self.modes)
+            if reference:
+                modes = tuple(m for m in modes if m == "offline")
             bad = sorted(set(spec.get("modes", ())) - {"online", "offline"})
             if bad:
                 raise ValueError(f"variant {name!r}: unknown modes {bad}")
@@ -152,7 +160,7 @@ class ReproduceConfig:
                 train = override(self.train, sets)
             except ValueError as exc:
                 raise ValueError(f"variant {name!r}: {exc}") from None
-            grid.append((name, train, modes))
+            grid.append((name, train, modes, reference))
         return grid
 
     def to_dict(self) -> dict[str, Any]:
@@ -195,10 +203,51 @@ def _presets() -> dict[str, ReproduceConfig]:
             synth_caseend_range_s=SYNTH["paper"].caseend_range_s, eval_cases=None,
             model_params={"rf": {"n_estimators": 100}}, seeds=(0, 1, 2),
             train=TrainConfig(online=OnlineConfig(n_epochs=10), tensorboard=False)),
+        # the ablation of the robust-agent options (docs/robust): the quick preset's cohorts
+        # and training, 3 mixers x 2 modes x 3 seeds per variant, judged on >= 100 true
+        # patients per department (the test split plus 120 extra evaluation patients)
+        "robust": ReproduceConfig(
+            preset="robust", synth_cases=SYNTH["quick"].n_cases,
+            synth_caseend_range_s=SYNTH["quick"].caseend_range_s, eval_cases=120,
+            compare_models=("rf",), model_params={"rf": {"n_estimators": 50}},
+            mixers=("vdn", "qmix", "ow_qmix"), seeds=(0, 1, 2), sim_ensemble=5, ope=False,
+            train=dataclasses.replace(quick_train, value_check_every=500),
+            variants=ROBUST_VARIANTS),
     }
 
 
-PRESETS = ("smoke", "quick", "paper")
+_ERROR_INPUTS = '["bis_error","bis_error_integral","bis_error_slope"]'
+_LONG = ["online.n_epochs=12", "offline.n_updates=12000"]
+ROBUST_VARIANTS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "inputs": {"set": [f"inputs.features={_ERROR_INPUTS}"]},
+    "stack4": {"set": ["inputs.stack=4"]},
+    "ensemble_mopo": {"set": ["env.ensemble=5", "env.mopo_lambda=5.0"], "modes": ["online"]},
+    "ensemble_morel": {"set": ["env.ensemble=5", "env.morel_threshold=5.0",
+                               "env.morel_penalty=-10.0"], "modes": ["online"]},
+    "residual_noise": {"set": ["env.residual_noise=true"], "modes": ["online"]},
+    "domain_rand": {"set": ["env.source=physiology"], "modes": ["online"]},
+    "mixed": {"set": ["env.source=mixed"], "modes": ["online"]},
+    "cql": {"set": ["learner.cql_alpha=1.0"], "modes": ["offline"]},
+    "bcq": {"set": ["learner.bcq_threshold=0.3"], "modes": ["offline"]},
+    "sigma10": {"set": ["env.reward_sigma=10.0"]},
+    "action_penalty": {"set": ["env.action_change_penalty=0.02"]},
+    "levels7": {"set": ["env.n_levels=7"]},
+    "per_kg": {"set": ["env.levels_per_kg=true"]},
+    "long": {"set": _LONG},
+    "best_online": {"set": [f"inputs.features={_ERROR_INPUTS}", "env.source=physiology",
+                            "env.reward_sigma=10.0", *_LONG], "modes": ["online"]},
+    "best_offline": {"set": [f"inputs.features={_ERROR_INPUTS}", "learner.cql_alpha=1.0",
+                             "env.reward_sigma=10.0", *_LONG], "modes": ["offline"]},
+    "d3rlpy_cql": {"reference": "cql"},
+    "d3rlpy_dqn": {"reference": "dqn"},
+}
+"""The ``robust`` preset's variants: the paper, each option of the robust-agent study alone,
+a combination per mode, and the d3rlpy references over the joint action (README, "Options
+for robust agents")."""
+
+
+PRESETS = ("smoke", "quick", "paper", "robust")
 
 
 def resolve(preset: str, *, settings: Sequence[str] = (), **overrides: Any) -> ReproduceConfig:

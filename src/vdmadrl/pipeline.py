@@ -122,6 +122,21 @@ def train_stage(data: Path, sim_dir: Path, out: Path, *, mixer: str, mode: str, 
     return {"n_updates": int(res.n_updates), "env_steps": int(res.env_steps), "out": str(out)}
 
 
+def reference_stage(data: Path, sim_dir: Path, out: Path, *, algo: str, n_steps: int, seed: int,
+                    replicate: int, variant: str, mixer: str, mode: str) -> dict:
+    """One d3rlpy reference run (`vdmadrl train-reference`) from scratch, labelled with its
+    replicate and variant (``mixer`` and ``mode`` label the stage for the report)."""
+    from vdmadrl.io import write_json
+    from vdmadrl.marl.reference import train_reference
+
+    if out.exists():
+        shutil.rmtree(out)
+    train_reference(data, sim_dir, out, algo=algo, seed=seed, n_steps=n_steps)
+    write_json(out / "inputs.json", {"data": str(data), "sim": str(sim_dir),
+                                     "replicate": int(replicate), "variant": variant})
+    return {"n_updates": int(n_steps), "env_steps": 0, "out": str(out)}
+
+
 def evaluate_stage(data: Path, sim_dir: Path, out: Path, *, run_dirs: Sequence[Path],
                    true_patients: Sequence[Path], seed: int, extra_test: Sequence[Path] = (),
                    ope: bool = True, progress: Progress | None = None) -> dict:
@@ -283,9 +298,20 @@ def _train_stages(config, plan: SeedPlan, out: Path, d: _Department) -> dict[str
     grid). A run's seed is that of its mixer, mode and replicate in every variant, so the
     variants are paired."""
     stages: dict[str, list[Stage]] = {}
-    for variant, train, modes in config.variant_grid():
+    for variant, train, modes, reference in config.variant_grid():
         base = out / "runs" / d.name / variant if variant else out / "runs" / d.name
         tag = f"{d.name}-{variant}" if variant else d.name
+        if reference:  # the d3rlpy reference: one offline run per replicate, no mixers
+            stages[variant] = [Stage(
+                f"train-{tag}-offline-s{rep}", reference_stage,
+                {"data": d.data, "sim_dir": d.sim, "out": base / f"offline-s{rep}",
+                 "algo": reference, "n_steps": train.offline.n_updates,
+                 "seed": plan.seed(f"train/{d.name}/{reference}/offline/{rep}"),
+                 "replicate": int(rep), "variant": variant, "mixer": f"d3rlpy_{reference}",
+                 "mode": "offline"},
+                [base / f"offline-s{rep}" / "model.pt"], after=[f"simulator-{d.name}"])
+                for rep in config.seeds if "offline" in modes]
+            continue
         stages[variant] = [Stage(
             f"train-{tag}-{mixer}-{mode}-s{rep}", train_stage,
             {"data": d.data, "sim_dir": d.sim, "out": base / f"{mixer}-{mode}-s{rep}",
@@ -416,14 +442,24 @@ def _write_ablation_report(out: Path, config, runner: StageRunner,
         for variant, stages in by_variant.items():
             for st in stages:
                 method = f"{variant}:{st.kwargs['mixer']}/{st.kwargs['mode']}"
-                b = budgets.setdefault((dept, method), {"n_updates": 0.0, "env_steps": 0.0, "n": 0})
+                b = budgets.setdefault((dept, method), {"n_updates": 0.0, "env_steps": 0.0,
+                                                        "n": 0, "q": [], "mc": []})
                 facts = runner.facts.get(st.name, {})
                 b["n_updates"] += facts.get("n_updates", float("nan"))
                 b["env_steps"] += facts.get("env_steps", float("nan"))
                 b["n"] += 1
+                check = st.kwargs["out"] / "value_check.csv"
+                if check.exists():  # the last value check: Q_tot(s_0) against the MC return
+                    last = pd.read_csv(check).tail(1)
+                    if len(last):
+                        b["q"].append(float(last["q_tot_start"].iloc[0]))
+                        b["mc"].append(float(last["mc_return_start"].iloc[0]))
     for b in budgets.values():
         b["n_updates"] /= b["n"]
         b["env_steps"] /= b["n"]
+        q, mc = b.pop("q"), b.pop("mc")
+        b["q_tot_start"] = sum(q) / len(q) if q else float("nan")
+        b["mc_return_start"] = sum(mc) / len(mc) if mc else float("nan")
     intro = reproduce_intro(config, departments=list(train), synthetic=synthetic, skipped={})
     rep = ablation_report(cm, title=f"vdmadrl reproduce: preset {config.preset} (ablation)",
                           intro=intro, budgets=budgets,

@@ -20,7 +20,7 @@ import json
 import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field, is_dataclass
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -51,9 +51,37 @@ def plain(x: Any) -> Any:
     return x
 
 
+def _non_default(x: Any) -> Any:
+    """:func:`plain`, except that a dataclass keeps only the fields that differ from their
+    defaults: a field added later with a default leaves the keys of earlier stages as they
+    were. (The flip side: a changed default does not invalidate a stamp; ``--force`` does.)"""
+    if is_dataclass(x) and not isinstance(x, type):
+        out = {}
+        for f in fields(x):
+            v = getattr(x, f.name)
+            if f.default is not MISSING:
+                default = f.default
+            elif f.default_factory is not MISSING:
+                default = f.default_factory()
+            else:
+                default = MISSING
+            if default is MISSING or v != default:
+                out[f.name] = _non_default(v)
+        return out
+    if isinstance(x, Mapping):
+        return {str(k): _non_default(v) for k, v in sorted(x.items(), key=lambda kv: str(kv[0]))}
+    if isinstance(x, list | tuple):
+        return [_non_default(v) for v in x]
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
 def stable_hash(obj: Any) -> str:
-    """SHA-256 of a JSON rendering of ``obj`` (dataclasses, dicts, lists, scalars, paths)."""
-    return hashlib.sha256(json.dumps(plain(obj), sort_keys=True, default=str).encode()).hexdigest()[:16]
+    """SHA-256 of a JSON rendering of ``obj`` (dataclasses, dicts, lists, scalars, paths);
+    dataclass fields at their defaults are left out (:func:`_non_default`)."""
+    return hashlib.sha256(json.dumps(_non_default(obj), sort_keys=True,
+                                     default=str).encode()).hexdigest()[:16]
 
 
 @dataclass(frozen=True)

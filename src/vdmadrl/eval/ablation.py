@@ -173,6 +173,7 @@ def ablation_tables(summary: pd.DataFrame,
                                       s[["d_clinician", "d_clinician_lo", "d_clinician_hi"]].to_numpy()],
             "Budget (updates / env steps)": [
                 _budget(budgets.get((dep, m))) for m in s["method"]],
+            "Q_tot(s0) / MC return": [_value(budgets.get((dep, m))) for m in s["method"]],
         })
         tables.append(Table(
             f"ablation_{dep}", f"Ablation, {dep}: on the {_env_name(env)}",
@@ -183,7 +184,12 @@ def ablation_tables(summary: pd.DataFrame,
                      "PID's and the clinician's on the same cases, 95 % paired bootstrap CI "
                      "with seeds as the outer level (▲ / ▼: CI above / below 0). "
                      "Learned-true CR: the same policy's CR in the learned model minus on the "
-                     "true patient, mean over cases.")))
+                     "true patient, mean over cases. Budget: gradient steps and training env "
+                     "steps per run. Q_tot(s0) / MC return: the last value check of the runs "
+                     "(mean Q_tot at the training cases' first step against the discounted "
+                     "return of the greedy policy in the training env; equal when the value "
+                     "estimates have converged, up to the return's missing tail beyond the "
+                     "case's end).")))
     return tables
 
 
@@ -191,6 +197,15 @@ def _budget(b: Mapping[str, float] | None) -> str:
     if not b:
         return ""
     return f"{b.get('n_updates', np.nan):,.0f} / {b.get('env_steps', np.nan):,.0f}"
+
+
+def _value(b: Mapping[str, float] | None) -> str:
+    """The runs' last value check (:mod:`vdmadrl.marl.value_check`): mean Q_tot at the
+    cases' first step against the mean discounted Monte Carlo return of the greedy policy in
+    the training env."""
+    if not b or not np.isfinite(b.get("q_tot_start", np.nan)):
+        return ""
+    return f"{b['q_tot_start']:.1f} / {b['mc_return_start']:.1f}"
 
 
 def _env_name(env: str) -> str:

@@ -437,7 +437,8 @@ class ReferencePolicy:
     @classmethod
     def from_run(cls, run_dir: str | Path, *, name: str | None = None) -> ReferencePolicy:
         """Load a :func:`train_reference` folder, labelled ``"d3rlpy_<algo>/offline/seed<s>"``
-        (the seed: the replicate of ``inputs.json`` when there is one)."""
+        (the seed: the replicate of ``inputs.json`` when there is one; ``"<variant>:"``
+        before it for a run of an ablation variant)."""
         from vdmadrl.eval.policies import PolicyMeta
 
         run_dir = Path(run_dir)
@@ -450,11 +451,15 @@ class ReferencePolicy:
         cfg = json.loads((run_dir / CONFIG_FILE).read_text())
         seed = int(cfg["seed"])
         inputs = run_dir / "inputs.json"
+        variant = ""
         if inputs.exists():
-            seed = int(json.loads(inputs.read_text()).get("replicate", seed))
+            info = json.loads(inputs.read_text())
+            seed = int(info.get("replicate", seed))
+            variant = str(info.get("variant", ""))
         mixer = cfg["mixer"]
-        meta = PolicyMeta(name or f"{mixer}/offline/seed{seed}", mixer=mixer, mode="offline",
-                          seed=seed)
+        label = f"{mixer}/offline/seed{seed}"
+        meta = PolicyMeta(name or (f"{variant}:{label}" if variant else label), mixer=mixer,
+                          mode="offline", seed=seed)
         return cls(_load(run_dir), int(cfg["n_levels"]), meta)
 
     def joint_greedy(self, state: np.ndarray, last_actions: np.ndarray) -> np.ndarray:
