@@ -32,6 +32,7 @@ import pandas as pd
 from vdmadrl.eval.metrics import CASE_KEYS
 from vdmadrl.eval.paired import PAIRED_SEED, paired_comparisons
 from vdmadrl.eval.report import Report, Table
+from vdmadrl.eval.stats import cr_per_step
 from vdmadrl.eval.tables import present_envs
 
 __all__ = [
@@ -102,7 +103,7 @@ def ablation_summary(case_metrics: pd.DataFrame, *, env: str | None = None,
     """
     cm = dedupe_references(case_metrics)
     cm = cm[cm["env"] != "recorded"].copy()
-    cm["cr_per_step"] = cm["cr"] / cm["n_steps"]
+    cm["cr_per_step"] = cr_per_step(cm)
     envs = present_envs(cm)
     env = envs[-1] if env is None else env
     if env not in envs:
