@@ -50,3 +50,44 @@ def test_bad_numbers_are_refused_naming_the_field(cls, name, value):
 def test_the_defaults_are_valid():
     for cls in {c for c, _, _ in BAD}:
         cls()
+
+
+# --------------------------------------------------------------------------- variants
+
+
+def test_variants_expand_into_a_grid_with_their_modes():
+    from vdmadrl.config import resolve
+
+    c = resolve("smoke", settings=[
+        'variants={"paper": {}, "stack": {"set": ["inputs.stack=3"]}, '
+        '"dr": {"set": ["env.source=physiology"], "modes": ["online"]}, "ref": {"reference": "cql"}}'])
+    grid = {name: (train, modes, ref) for name, train, modes, ref in c.variant_grid()}
+    assert grid["paper"][0] == c.train and grid["paper"][1] == ("online", "offline")
+    assert grid["stack"][0].inputs.stack == 3
+    assert grid["dr"][0].env.source == "physiology" and grid["dr"][1] == ("online",)
+    assert grid["ref"][1:] == (("offline",), "cql")
+    assert resolve("smoke").variant_grid() == [("", resolve("smoke").train, ("online", "offline"), "")]
+
+
+@pytest.mark.parametrize("variants, match", [
+    ('{"Bad Name": {}}', "lowercase"),
+    ('{"a": {"sett": []}}', "expected"),
+    ('{"a": {"set": ["inputs.nope=1"]}}', "variant 'a'.*no field 'nope'"),
+    ('{"a": {"set": "inputs.stack=2"}}', "list of PATH=VALUE"),
+    ('{"a": {"modes": ["sideways"]}}', "unknown modes"),
+    ('{"a": {"reference": "sac"}}', "reference must be"),
+])
+def test_bad_variants_are_errors_naming_the_variant(variants, match):
+    from vdmadrl.config import resolve
+
+    with pytest.raises(ValueError, match=match):
+        resolve("smoke", settings=[f"variants={variants}"])
+
+
+def test_the_robust_preset_resolves():
+    from vdmadrl.config import resolve
+
+    c = resolve("robust")
+    names = [v[0] for v in c.variant_grid()]
+    assert names[0] == "paper" and "d3rlpy_cql" in names and c.eval_cases >= 100
+    assert len(c.seeds) >= 3 and {"vdn", "qmix"} <= set(c.mixers)
