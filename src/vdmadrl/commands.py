@@ -14,7 +14,7 @@ __all__ = ["evaluate_runs", "train_run"]
 
 def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: str, mode: str,
               seed: int, config=None, batch_cases: int = 16, resume: bool = False,
-              replicate: int | None = None,
+              replicate: int | None = None, variant: str = "",
               progress: Callable[[int, int, dict], None] | None = None):
     """`vdmadrl train`: one mixer, one mode, one seed, on a dataset and a fitted simulator.
 
@@ -22,7 +22,11 @@ def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: 
     (``batch_cases`` at a time; 1 reproduces the paper's Algorithm 1 exactly). Offline, they
     learn from the training cases' recorded transitions, the recorded doses mapped to the
     nearest action levels; state encoding, action levels and reward are the simulator's,
-    so both modes see the same numbers.
+    so both modes see the same numbers. The options of ``config.env`` and ``config.inputs``
+    change them (:mod:`vdmadrl.sim.training`); a run whose levels are not the simulator's
+    writes them to ``out/levels.json``, and the evaluation doses its agents through them.
+    With ``config.value_check_every > 0`` the value check rolls the greedy policy out in a
+    separate env (:func:`~vdmadrl.sim.training.value_check_env`).
 
     Args:
         data: the dataset (Parquet).
@@ -35,6 +39,8 @@ def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: 
         resume: continue an interrupted run.
         replicate: the run's replicate label in a grid (``reproduce``'s ``seeds``); the
             evaluation labels the run with it (default: ``seed``).
+        variant: the run's variant in an ablation grid (``reproduce``'s ``variants``); the
+            evaluation labels it ``"<variant>:<mixer>/<mode>/seed<k>"``.
         progress: ``progress(done, total, info)``.
     """
     import numpy as np
@@ -44,8 +50,14 @@ def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: 
     from vdmadrl.marl.config import TrainConfig
     from vdmadrl.marl.recurrent import offline_dataset
     from vdmadrl.marl.train import run_training
+    from vdmadrl.sim.levels import LEVELS_FILE, save_run_levels
     from vdmadrl.sim.simulator import load_simulator
-    from vdmadrl.sim.training import run_levels, training_env, training_transitions
+    from vdmadrl.sim.training import (
+        run_levels,
+        training_env,
+        training_transitions,
+        value_check_env,
+    )
 
     torch.set_num_threads(1)
     base = config or TrainConfig()
@@ -54,17 +66,27 @@ def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: 
     train = load_dataset(data, split="train")
     sim = load_simulator(sim_dir)
     out = Path(out)
+    levels = run_levels(sim, train, cfg)
+    case_ids = np.unique(train["caseid"].to_numpy())
+    checks = {}
+    if cfg.value_check_every > 0:  # its own env: the training env's state stays untouched
+        checks = {"value_case_ids": case_ids,
+                  "value_env": value_check_env(sim, train, cfg, seed=seed, batch_size=min(
+                      cfg.value_check_cases, case_ids.size))}
     if mode == "online":
         env = training_env(sim, train, cfg, batch_size=batch_cases, seed=seed)
-        result = run_training(cfg, out, env=env, case_ids=np.unique(train["caseid"].to_numpy()),
-                              resume=resume, progress=progress)
+        result = run_training(cfg, out, env=env, case_ids=case_ids, resume=resume,
+                              progress=progress, **checks)
     else:
         ts = offline_dataset(training_transitions(sim, train, cfg), cfg.learner)
-        result = run_training(cfg, out, transitions=ts,
-                              n_actions=run_levels(sim, train, cfg).n_levels,
-                              resume=resume, progress=progress)
+        result = run_training(cfg, out, transitions=ts, n_actions=levels.n_levels,
+                              resume=resume, progress=progress, **checks)
+    if levels is not sim.levels:  # the evaluation doses this run's agents through them
+        save_run_levels(out, levels)
+    else:
+        (out / LEVELS_FILE).unlink(missing_ok=True)
     inputs = {"data": str(data), "sim": str(sim_dir),
-              "replicate": int(seed if replicate is None else replicate)}
+              "replicate": int(seed if replicate is None else replicate), "variant": variant}
     write_json(out / "inputs.json", inputs)
     return result
 
@@ -72,7 +94,7 @@ def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: 
 def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str | Path],
                   out: str | Path, *,
                   true_patients: str | Path | Sequence[str | Path] | None = None,
-                  extra_test: Sequence[str | Path] = (), seed: int = 0,
+                  extra_test: Sequence[str | Path] = (), seed: int = 0, ope: bool = True,
                   progress: Callable[[int, int], None] | None = None) -> dict[str, Path]:
     """`vdmadrl evaluate`: every trained run, PID (continuous, and on the agents' levels), the
     synthetic clinician and human experience on the test cases, in the learned model and on a
@@ -93,6 +115,8 @@ def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str 
             their cases count as test cases; nothing was trained on them).
         seed: the evaluation's seed: the true patients' monitor noise and, for real data,
             the population patients.
+        ope: run the off-policy evaluation; False writes an ``ope.csv`` without rows (an
+            ablation of hundreds of runs on synthetic data has the true patients instead).
 
     Writes ``out/rollouts.parquet`` (the tidy frame), ``out/case_metrics.csv`` and
     ``out/ope.csv``: off-policy estimates of every run on the logged test cases
@@ -105,9 +129,10 @@ def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str 
 
     from vdmadrl.data.dataset import load_dataset
     from vdmadrl.eval.metrics import case_metrics
-    from vdmadrl.eval.ope import ope_estimates
-    from vdmadrl.eval.policies import ClinicianAdapter, GreedyAgentPolicy, PIDConfig, PIDPolicy
+    from vdmadrl.eval.ope import OPE_COLUMNS, ope_estimates
+    from vdmadrl.eval.policies import ClinicianAdapter, PIDConfig, PIDPolicy
     from vdmadrl.eval.rollout import evaluate_policies
+    from vdmadrl.marl.reference import run_policy
     from vdmadrl.sim.dynamics import TruePatientDynamics
     from vdmadrl.sim.env import BatchedAnesthesiaEnv, CaseTable
     from vdmadrl.sim.simulator import load_simulator
@@ -131,7 +156,7 @@ def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str 
         return BatchedAnesthesiaEnv(dynamics, cases, sim.encoder, sim.levels, batch_size=1)
 
     envs = {"learned": env(sim.dynamics())}
-    agents = [GreedyAgentPolicy.from_run(d) for d in run_dirs]
+    agents = [run_policy(d) for d in run_dirs]  # trained agents, or a d3rlpy reference
     policies = list(agents)
     pid = PIDConfig(rftn_ml_per_ppf_ml=PIDPolicy.ratio_from_dataset(df[df["split"] == "train"]))
     policies.append(PIDPolicy(pid))
@@ -154,5 +179,6 @@ def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str 
         cm.to_csv(tmp, index=False)
     ope_path = out / "ope.csv"
     with atomic_path(ope_path) as tmp:
-        ope_estimates(df, sim, agents, seed=seed).to_csv(tmp, index=False)
+        (ope_estimates(df, sim, agents, seed=seed) if ope
+         else pd.DataFrame(columns=list(OPE_COLUMNS))).to_csv(tmp, index=False)
     return {"rollouts": frame_path, "case_metrics": cm_path, "ope": ope_path}

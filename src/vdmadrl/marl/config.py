@@ -21,6 +21,7 @@ from typing import Any, Literal
 __all__ = [
     "AGENT_INPUTS",
     "ENV_SOURCES",
+    "RECURRENT_OPTIONS",
     "InputsConfig",
     "LearnerConfig",
     "OfflineConfig",
@@ -35,6 +36,19 @@ __all__ = [
 def _positive(name: str, value: float) -> None:
     if not value > 0:
         raise ValueError(f"{name} must be > 0, got {value!r}")
+
+
+RECURRENT_OPTIONS: frozenset[str] = frozenset({
+    "mixer", "mixer_kwargs", "agent_hidden", "share_agent_params", "agent", "rnn_hidden",
+    "sequence_length", "burn_in", "n_actions_per_agent", "gamma", "optimizer", "lr",
+    "adam_eps", "rmsprop_alpha", "rmsprop_eps", "grad_clip_norm", "double_q",
+    "target_update_interval", "target_tau", "wqmix_alpha", "qtran_opt_weight",
+    "qtran_nopt_weight", "cql_alpha", "max_joint_actions"})
+"""The :class:`LearnerConfig` fields that the GRU agents
+(:class:`~vdmadrl.marl.recurrent.RecurrentLearner`) implement (``agent_hidden`` is unused:
+``rnn_hidden`` sets their width). With ``agent="gru"`` every other field (``bcq_threshold``,
+``bcq_hidden``, and any option added later until the GRU learner implements it) must keep
+its default: the config is refused, never run with the option silently ignored."""
 
 
 @dataclass(frozen=True)
@@ -91,6 +105,14 @@ class LearnerConfig:
     paper's plain TD loss."""
     max_joint_actions: int = 4096
     """Guard for enumerating the K**N joint actions (CQL penalty, joint Q tables)."""
+    bcq_threshold: float | None = None
+    """Discrete BCQ (Fujimoto et al. 2019, "Benchmarking batch deep RL algorithms on Atari"):
+    tau in [0, 1]. A behaviour model per agent, pi_b(u_i | s), learns the recorded actions by
+    cross-entropy; only levels with ``pi_b(u|s) / max_u pi_b(u|s) >= tau`` may be chosen by
+    the TD target's argmax and by :meth:`~vdmadrl.marl.learner.Learner.greedy_actions`.
+    None: no behaviour model, the paper's learner (0 trains one but filters nothing)."""
+    bcq_hidden: tuple[int, ...] = (64,)
+    """Hidden widths of each agent's behaviour model (ReLU; used when bcq_threshold is set)."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.gamma <= 1.0:
@@ -116,6 +138,10 @@ class LearnerConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if any(h < 1 for h in self.agent_hidden):
             raise ValueError(f"agent_hidden widths must be >= 1, got {self.agent_hidden}")
+        if self.bcq_threshold is not None and not 0.0 <= self.bcq_threshold <= 1.0:
+            raise ValueError(f"bcq_threshold must be in [0, 1] or None, got {self.bcq_threshold}")
+        if any(h < 1 for h in self.bcq_hidden):
+            raise ValueError(f"bcq_hidden must be widths >= 1, got {self.bcq_hidden}")
         if self.n_actions_per_agent is not None and any(k < 1 for k in self.n_actions_per_agent):
             raise ValueError(f"n_actions_per_agent must be >= 1, got {self.n_actions_per_agent}")
         if self.agent not in ("mlp", "gru"):
@@ -126,6 +152,14 @@ class LearnerConfig:
         if not 0 <= self.burn_in < self.sequence_length:
             raise ValueError(f"burn_in must be in [0, sequence_length={self.sequence_length}), "
                              f"got {self.burn_in}")
+        if self.agent == "gru":
+            for f in dataclasses.fields(self):
+                default = (f.default_factory() if f.default is dataclasses.MISSING  # type: ignore[misc]
+                           else f.default)
+                if f.name not in RECURRENT_OPTIONS and getattr(self, f.name) != default:
+                    raise ValueError(f"{f.name}={getattr(self, f.name)!r} is not implemented for "
+                                     f"agent='gru' (RecurrentLearner); keep the default "
+                                     f"{default!r} or use agent='mlp'")
 
 
 @dataclass(frozen=True)
@@ -203,7 +237,8 @@ class InputsConfig:
     """
 
     features: tuple[str, ...] = ()
-    """Any of :data:`AGENT_INPUTS`, appended in this order to the encoded state."""
+    """Any of :data:`AGENT_INPUTS`, appended in this order to the encoded state (definitions
+    and scales: :mod:`vdmadrl.sim.inputs`)."""
     stack: int = 1
     """Observations (state plus features) of the last ``stack`` steps, concatenated (1: the
     current one only); steps before the case's first record repeat the first."""
@@ -231,7 +266,8 @@ class TrainEnvConfig:
     """Online episodes run in: ``"model"`` (the fitted patient model, the paper),
     ``"physiology"`` (the physiology engine on virtual patients drawn from the population
     priors, with surgical stimulation and monitor noise, never a test case's true patient:
-    domain randomization) or ``"mixed"`` (each round in one or the other)."""
+    domain randomization, :mod:`vdmadrl.sim.randomized`) or ``"mixed"`` (each round in one
+    or the other). Offline runs ignore it: their data are the record."""
     physiology_fraction: float = 0.5
     """``"mixed"``: the probability that a round of episodes runs in the physiology engine."""
     ensemble: int = 1
@@ -269,6 +305,12 @@ class TrainEnvConfig:
             raise ValueError(f"mopo_lambda must be >= 0, got {self.mopo_lambda}")
         if (self.mopo_lambda > 0 or self.morel_threshold is not None) and self.ensemble < 2:
             raise ValueError("mopo_lambda and morel_threshold need an ensemble (ensemble >= 2)")
+        if self.source != "model" and (self.mopo_lambda > 0 or self.morel_threshold is not None):
+            raise ValueError("mopo_lambda and morel_threshold need source='model' (the "
+                             "physiology engine has no ensemble to disagree)")
+        if self.source == "physiology" and (self.ensemble > 1 or self.residual_noise):
+            raise ValueError("ensemble and residual_noise change the learned model; with "
+                             "source='physiology' there is none")
         if self.morel_threshold is not None and not self.morel_threshold > 0:
             raise ValueError(f"morel_threshold must be > 0 or None, got {self.morel_threshold}")
         _positive("reward_sigma", self.reward_sigma)
@@ -294,12 +336,23 @@ class TrainConfig:
     """Gradient steps between resumable checkpoints (online: checked after each round)."""
     tensorboard: bool = True
     """Also write TensorBoard events when ``tensorboard`` is importable."""
+    value_check_every: int = 0
+    """Every this many gradient steps, roll the greedy policy (epsilon 0) out from the first
+    record of ``value_check_cases`` training cases and log the online Q_tot(s_0, u_0) against
+    the discounted return it then earns (``value_check.csv``, :mod:`vdmadrl.marl.value_check`);
+    0 (default): never."""
+    value_check_cases: int = 8
+    """Training cases of the value check: the first ones by case id (a fixed set)."""
 
     def __post_init__(self) -> None:
         if self.mode not in ("online", "offline"):
             raise ValueError(f"mode must be 'online' or 'offline', got {self.mode!r}")
         if self.checkpoint_every < 1:
             raise ValueError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
+        if self.value_check_every < 0:
+            raise ValueError(f"value_check_every must be >= 0, got {self.value_check_every}")
+        if self.value_check_cases < 1:
+            raise ValueError(f"value_check_cases must be >= 1, got {self.value_check_cases}")
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
 
