@@ -236,9 +236,10 @@ ROBUST_VARIANTS: dict[str, dict[str, Any]] = {
     "per_kg": {"set": ["env.levels_per_kg=true"]},
     "long": {"set": _LONG},
     "best_online": {"set": [f"inputs.features={_ERROR_INPUTS}", "env.source=physiology",
-                            "env.reward_sigma=10.0", *_LONG], "modes": ["online"]},
+                            "env.reward_sigma=10.0"], "modes": ["online"]},
     "best_offline": {"set": [f"inputs.features={_ERROR_INPUTS}", "learner.cql_alpha=1.0",
-                             "env.reward_sigma=10.0", *_LONG], "modes": ["offline"]},
+                             "env.reward_sigma=10.0"], "modes": ["offline"]},
+    "gru": {"set": ["learner.agent=gru"]},
     "d3rlpy_cql": {"reference": "cql"},
     "d3rlpy_dqn": {"reference": "dqn"},
 }
