@@ -217,7 +217,7 @@ def _presets() -> dict[str, ReproduceConfig]:
 
 
 _ERROR_INPUTS = '["bis_error","bis_error_integral","bis_error_slope"]'
-_LONG = ["online.n_epochs=12", "offline.n_updates=12000"]
+_LONG = ["online.n_epochs=9", "offline.n_updates=9000"]  # 3x the quick budget
 ROBUST_VARIANTS: dict[str, dict[str, Any]] = {
     "paper": {},
     "inputs": {"set": [f"inputs.features={_ERROR_INPUTS}"]},
