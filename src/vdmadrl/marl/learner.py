@@ -1,7 +1,9 @@
 """One Learner for every mixer: agents + mixer + target networks + optimiser.
 
-``Learner.update(batch)`` holds the only TD logic of the package (online and offline
-training both call it). The mixer class comes from the registry and its capability flags
+:func:`td_loss` holds the only TD logic of the package: a pure function of the networks'
+parameters and a batch, which ``Learner.update(batch)`` (online and offline training) and the
+stacked learner of :mod:`vdmadrl.marl.vectorized` (``torch.func.vmap`` over several runs'
+parameters) both call. The mixer class comes from the registry and its capability flags
 select the loss terms; nothing here branches on a mixer's name:
 
 * every mixer: ``td_loss(Q_tot(s, u), y)`` with the double-Q target
@@ -26,17 +28,157 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torch import nn
 
 from vdmadrl.io import damaged, load_torch, save_torch
 from vdmadrl.marl import losses
 from vdmadrl.marl.buffer import TransitionBatch
 from vdmadrl.marl.config import LearnerConfig, config_from_dict, config_to_dict
-from vdmadrl.marl.mixers import make_mixer, mixer_class
+from vdmadrl.marl.mixers import Mixer, make_mixer, mixer_class
 from vdmadrl.marl.networks import AgentQNetworks
 
-__all__ = ["Learner"]
+__all__ = ["Learner", "LearnerNets", "masked_q", "mix_all", "one_hot", "td_loss"]
 
 _FORMAT = 1
+
+
+def masked_q(q: torch.Tensor, avail_actions: torch.Tensor) -> torch.Tensor:
+    """``q (B, N, K)`` with unavailable (padded) levels ``avail_actions (N, K)`` at -inf."""
+    return q.masked_fill(~avail_actions, float("-inf"))
+
+
+def one_hot(actions: torch.Tensor, n_actions: int) -> torch.Tensor:
+    """``(..., N)`` int64 indices in ``[0, K)`` -> ``(..., N, K)`` float32 one-hot.
+
+    Built by comparison rather than ``F.one_hot`` (which checks the index range with a
+    data-dependent ``.item()``), so it also runs under ``torch.func.vmap``; the values are
+    the same 0.0/1.0.
+    """
+    return (actions.unsqueeze(-1) == torch.arange(n_actions, device=actions.device)).to(torch.float32)
+
+
+def mix_all(mixer: Mixer, q: torch.Tensor, state: torch.Tensor, *, joint: torch.Tensor,
+            avail_actions: torch.Tensor, central: bool = False) -> torch.Tensor:
+    """Mix every joint action ``joint (J, N)``: ``q (B, N, K), state (B, S) -> (B, J)``."""
+    b, n, k = q.shape
+    j, s = joint.shape[0], state.shape[1]
+    idx = joint.unsqueeze(0).expand(b, j, n)
+    chosen = q.gather(2, idx.transpose(1, 2)).transpose(1, 2)  # (B, J, N)
+    s_rep = state.unsqueeze(1).expand(b, j, s).reshape(b * j, s)
+    if central:
+        return mixer.central_mix(chosen.reshape(b * j, n), s_rep).view(b, j)
+    max_q = masked_q(q, avail_actions).max(dim=-1).values.detach()
+    max_rep = max_q.unsqueeze(1).expand(b, j, n).reshape(b * j, n)
+    out = mixer(chosen.reshape(b * j, n), s_rep, actions=one_hot(idx.reshape(b * j, n), k),
+                max_agent_qs=max_rep)
+    return out.view(b, j)
+
+
+class LearnerNets(nn.Module):
+    """The four networks of a learner in one module (so ``torch.func`` can swap their
+    parameters for a stacked learner; see :mod:`vdmadrl.marl.vectorized`).
+
+    ``forward(batch, **kw)`` is :func:`td_loss` of these networks.
+    """
+
+    def __init__(self, agents: AgentQNetworks, mixer: Mixer, target_agents: AgentQNetworks,
+                 target_mixer: Mixer):
+        super().__init__()
+        self.agents, self.mixer = agents, mixer
+        self.target_agents, self.target_mixer = target_agents, target_mixer
+
+    def forward(self, batch: TransitionBatch, **kwargs: Any) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        return td_loss(self, batch, **kwargs)
+
+
+def td_loss(nets: LearnerNets, batch: TransitionBatch, *, config: LearnerConfig,
+            mixer_cls: type[Mixer], avail_actions: torch.Tensor,
+            joint: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The loss of one gradient step (a pure function of the networks' parameters and the
+    batch; the module docstring lists its terms). No ``.item()``, no data-dependent control
+    flow: it also runs under ``torch.func.vmap`` over stacked parameters.
+
+    Args:
+        nets: online and target agents and mixer.
+        batch: ``B`` transitions (validated by the caller).
+        config: the learner configuration.
+        mixer_cls: the mixer's class (its capability flags pick the loss terms).
+        avail_actions: ``(N, K)`` bool, the available levels of each agent.
+        joint: ``(J, N)`` all joint actions (needed when ``config.cql_alpha > 0``).
+    Returns:
+        ``(loss, metrics)``: the scalar loss (with its graph) and scalar metric tensors
+        (``td_loss``, ``q_tot_mean``, ``target_mean``, ``td_abs_mean`` and the terms of the
+        mixer's loss), detached.
+    """
+    cfg, cls = config, mixer_cls
+    k = avail_actions.shape[1]
+    agents, mixer, target_agents, target_mixer = (nets.agents, nets.mixer, nets.target_agents,
+                                                  nets.target_mixer)
+    s, a, la, s2, mask = batch.state, batch.actions, batch.last_actions, batch.next_state, batch.mask
+    a_oh = one_hot(a, k)
+
+    q = agents(s, la)                                            # (B, N, K)
+    chosen = q.gather(2, a.unsqueeze(2)).squeeze(2)              # (B, N)
+    max_now, greedy_now = masked_q(q.detach(), avail_actions).max(dim=-1)  # (B, N)
+
+    with torch.no_grad():
+        q2_target = target_agents(s2, a)                         # agents' input at t+1: u_t
+        q2_select = agents(s2, a) if cfg.double_q else q2_target
+        greedy_next = masked_q(q2_select, avail_actions).argmax(dim=-1)
+        if cls.has_central_q:
+            next_value = target_mixer.central_q(s2, a, greedy_next)
+        else:
+            chosen2 = q2_target.gather(2, greedy_next.unsqueeze(2)).squeeze(2)
+            max2 = masked_q(q2_target, avail_actions).max(dim=-1).values
+            next_value = target_mixer(chosen2, s2, actions=one_hot(greedy_next, k),
+                                      max_agent_qs=max2)
+        y = losses.td_target(batch.reward, next_value, batch.terminated, cfg.gamma)
+
+    q_tot = mixer(chosen, s, actions=a_oh, max_agent_qs=max_now)
+    metrics: dict[str, torch.Tensor] = {}
+    if cls.has_central_q:
+        central_qs = mixer.central_agent_qs(s, la)               # (B, N, K)
+        q_star = mixer.central_mix(central_qs.gather(2, a.unsqueeze(2)).squeeze(2), s)
+        with torch.no_grad():
+            central_greedy = target_mixer.central_q(s, la, greedy_now)
+        w = cls.weighting(q_tot, y, is_greedy=(a == greedy_now).all(dim=1),
+                          central_target_greedy=central_greedy, alpha=cfg.wqmix_alpha)
+        td = losses.td_loss(q_tot, y, weights=w, mask=mask)
+        central_loss = losses.td_loss(q_star, y, mask=mask)
+        loss = td + central_loss
+        metrics.update(central_loss=central_loss, weight_mean=losses.masked_mean(w, mask))
+    else:
+        td = losses.td_loss(q_tot, y, mask=mask)
+        loss = td
+    if cls.has_state_value:
+        with torch.no_grad():
+            q_jt_greedy = mixer(max_now, s, actions=one_hot(greedy_now, k))
+        l_opt, l_nopt = losses.qtran_penalties(
+            sum_max_q=masked_q(q, avail_actions).max(dim=-1).values.sum(dim=1),
+            q_jt_greedy=q_jt_greedy, v_jt=mixer.state_value(s),
+            sum_chosen_q=chosen.sum(dim=1), q_jt_chosen=q_tot, mask=mask)
+        loss = loss + cfg.qtran_opt_weight * l_opt + cfg.qtran_nopt_weight * l_nopt
+        metrics.update(opt_loss=l_opt, nopt_loss=l_nopt)
+    if cfg.cql_alpha > 0:
+        if joint is None:
+            raise ValueError("cql_alpha > 0 needs the joint actions (joint=)")
+        valid = avail_actions[torch.arange(avail_actions.shape[0]), joint].all(dim=1)
+        penalty = losses.joint_cql_penalty(
+            mix_all(mixer, q, s, joint=joint, avail_actions=avail_actions), q_tot,
+            valid=valid, mask=mask)
+        if cls.has_central_q:  # Q* provides the bootstrap: keep it conservative too
+            penalty = penalty + losses.joint_cql_penalty(
+                mix_all(mixer, central_qs, s, joint=joint, avail_actions=avail_actions,
+                        central=True), q_star, valid=valid, mask=mask)
+        loss = loss + cfg.cql_alpha * penalty
+        metrics["cql_penalty"] = penalty
+
+    q_tot_d = q_tot.detach()
+    out = {"td_loss": td.detach(), "q_tot_mean": losses.masked_mean(q_tot_d, mask),
+           "target_mean": losses.masked_mean(y, mask),
+           "td_abs_mean": losses.masked_mean((q_tot_d - y).abs(), mask)}
+    out.update({name: v.detach() for name, v in metrics.items()})
+    return loss, out
 
 
 class Learner:
@@ -81,6 +223,7 @@ class Learner:
                                     n_actions=n_actions, **config.mixer_kwargs)
         self.target_agents = copy.deepcopy(self.agents)
         self.target_mixer = copy.deepcopy(self.mixer)
+        self.nets = LearnerNets(self.agents, self.mixer, self.target_agents, self.target_mixer)
         for p in (*self.target_agents.parameters(), *self.target_mixer.parameters()):
             p.requires_grad_(False)
         self.params = [*self.agents.parameters(), *self.mixer.parameters()]
@@ -97,7 +240,7 @@ class Learner:
     # ------------------------------------------------------------------ acting
     def _masked(self, q: torch.Tensor) -> torch.Tensor:
         """``q (B, N, K)`` with unavailable (padded) levels at -inf, for max/argmax."""
-        return q.masked_fill(~self.avail_actions, float("-inf"))
+        return masked_q(q, self.avail_actions)
 
     def agent_qs(self, state: torch.Tensor, last_actions: torch.Tensor, *,
                  target: bool = False) -> torch.Tensor:
@@ -125,19 +268,9 @@ class Learner:
     def _mix_all(self, q: torch.Tensor, state: torch.Tensor, *, target: bool = False,
                  central: bool = False) -> torch.Tensor:
         """Mix every joint action: ``q (B, N, K), state (B, S) -> (B, J)``."""
-        joint = self.joint_actions()
-        b, j = q.shape[0], joint.shape[0]
-        idx = joint.unsqueeze(0).expand(b, j, self.n_agents)
-        chosen = q.gather(2, idx.transpose(1, 2)).transpose(1, 2)  # (B, J, N)
-        s_rep = state.unsqueeze(1).expand(b, j, self.state_dim).reshape(b * j, self.state_dim)
-        mixer = self.target_mixer if target else self.mixer
-        if central:
-            return mixer.central_mix(chosen.reshape(b * j, self.n_agents), s_rep).view(b, j)
-        max_q = self._masked(q).max(dim=-1).values.detach()
-        max_rep = max_q.unsqueeze(1).expand(b, j, self.n_agents).reshape(b * j, self.n_agents)
-        out = mixer(chosen.reshape(b * j, self.n_agents), s_rep,
-                    actions=idx.reshape(b * j, self.n_agents), max_agent_qs=max_rep)
-        return out.view(b, j)
+        return mix_all(self.target_mixer if target else self.mixer, q, state,
+                       joint=self.joint_actions(), avail_actions=self.avail_actions,
+                       central=central)
 
     @torch.no_grad()
     def joint_q_values(self, state: torch.Tensor, last_actions: torch.Tensor, *,
@@ -176,72 +309,21 @@ class Learner:
         ``weight_mean`` (WQMIX), ``opt_loss`` and ``nopt_loss`` (QTRAN), ``cql_penalty``.
         """
         self._check_batch(batch)
-        cfg, cls = self.config, self.mixer_cls
-        s, a, la, s2, mask = batch.state, batch.actions, batch.last_actions, batch.next_state, batch.mask
-
-        q = self.agents(s, la)                                       # (B, N, K)
-        chosen = q.gather(2, a.unsqueeze(2)).squeeze(2)              # (B, N)
-        max_now, greedy_now = self._masked(q.detach()).max(dim=-1)   # (B, N)
-
-        with torch.no_grad():
-            q2_target = self.target_agents(s2, a)                    # agents' input at t+1: u_t
-            q2_select = self.agents(s2, a) if cfg.double_q else q2_target
-            greedy_next = self._masked(q2_select).argmax(dim=-1)
-            if cls.has_central_q:
-                next_value = self.target_mixer.central_q(s2, a, greedy_next)
-            else:
-                chosen2 = q2_target.gather(2, greedy_next.unsqueeze(2)).squeeze(2)
-                max2 = self._masked(q2_target).max(dim=-1).values
-                next_value = self.target_mixer(chosen2, s2, actions=greedy_next, max_agent_qs=max2)
-            y = losses.td_target(batch.reward, next_value, batch.terminated, cfg.gamma)
-
-        q_tot = self.mixer(chosen, s, actions=a, max_agent_qs=max_now)
-        metrics: dict[str, torch.Tensor] = {}
-        if cls.has_central_q:
-            central_qs = self.mixer.central_agent_qs(s, la)          # (B, N, K)
-            q_star = self.mixer.central_mix(central_qs.gather(2, a.unsqueeze(2)).squeeze(2), s)
-            with torch.no_grad():
-                central_greedy = self.target_mixer.central_q(s, la, greedy_now)
-            w = cls.weighting(q_tot, y, is_greedy=(a == greedy_now).all(dim=1),
-                              central_target_greedy=central_greedy, alpha=cfg.wqmix_alpha)
-            td = losses.td_loss(q_tot, y, weights=w, mask=mask)
-            central_loss = losses.td_loss(q_star, y, mask=mask)
-            loss = td + central_loss
-            metrics.update(central_loss=central_loss, weight_mean=losses.masked_mean(w, mask))
-        else:
-            td = losses.td_loss(q_tot, y, mask=mask)
-            loss = td
-        if cls.has_state_value:
-            with torch.no_grad():
-                q_jt_greedy = self.mixer(max_now, s, actions=greedy_now)
-            l_opt, l_nopt = losses.qtran_penalties(
-                sum_max_q=self._masked(q).max(dim=-1).values.sum(dim=1),
-                q_jt_greedy=q_jt_greedy, v_jt=self.mixer.state_value(s),
-                sum_chosen_q=chosen.sum(dim=1), q_jt_chosen=q_tot, mask=mask)
-            loss = loss + cfg.qtran_opt_weight * l_opt + cfg.qtran_nopt_weight * l_nopt
-            metrics.update(opt_loss=l_opt, nopt_loss=l_nopt)
-        if cfg.cql_alpha > 0:
-            valid = self.joint_valid()
-            penalty = losses.joint_cql_penalty(self._mix_all(q, s), q_tot, valid=valid, mask=mask)
-            if cls.has_central_q:  # Q* provides the bootstrap: keep it conservative too
-                penalty = penalty + losses.joint_cql_penalty(
-                    self._mix_all(central_qs, s, central=True), q_star, valid=valid, mask=mask)
-            loss = loss + cfg.cql_alpha * penalty
-            metrics["cql_penalty"] = penalty
-
+        loss, metrics = td_loss(self.nets, batch, config=self.config, mixer_cls=self.mixer_cls,
+                                avail_actions=self.avail_actions,
+                                joint=self.joint_actions() if self.config.cql_alpha > 0 else None)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip_norm)
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.config.grad_clip_norm)
         self.optimizer.step()
         self.n_updates += 1
         self._update_targets()
 
-        out = {"loss": float(loss.detach()), "td_loss": float(td.detach()),
-               "q_tot_mean": float(losses.masked_mean(q_tot.detach(), mask)),
-               "target_mean": float(losses.masked_mean(y, mask)),
-               "td_abs_mean": float(losses.masked_mean((q_tot.detach() - y).abs(), mask)),
-               "grad_norm": float(grad_norm)}
-        out.update({k: float(v.detach()) for k, v in metrics.items()})
+        out = {"loss": float(loss.detach()), "td_loss": float(metrics.pop("td_loss")),
+               "q_tot_mean": float(metrics.pop("q_tot_mean")),
+               "target_mean": float(metrics.pop("target_mean")),
+               "td_abs_mean": float(metrics.pop("td_abs_mean")), "grad_norm": float(grad_norm)}
+        out.update({k: float(v) for k, v in metrics.items()})
         return out
 
     @torch.no_grad()
