@@ -157,11 +157,16 @@ class StackedLearner:
                        runs: Sequence[int] | None = None) -> torch.Tensor:
         """Each run's decentralised greedy actions: ``(R', B, S), (R', B, N) -> (R', B, N)``
         for the runs ``runs`` (all when None), in that order."""
-        flat = self.flat.detach() if runs is None else self.flat.detach()[list(runs)]
-        if state.shape[0] != flat.shape[0] or last_actions.shape[:2] != state.shape[:2]:
-            raise ValueError(f"state must be (R'={flat.shape[0]}, B, S) and last_actions "
+        rows = list(range(self.n_runs)) if runs is None else list(runs)
+        if state.shape[0] != len(rows) or last_actions.shape[:2] != state.shape[:2]:
+            raise ValueError(f"state must be (R'={len(rows)}, B, S) and last_actions "
                              f"(R', B, N), got {tuple(state.shape)} and {tuple(last_actions.shape)}")
-        agents = {n[len("agents."):]: v for n, v in self._views(flat, self._online).items()
+        if runs is not None:  # every run's kernels, whoever acts (as in update)
+            s_all = state.new_zeros((self.n_runs, *state.shape[1:]))
+            la_all = last_actions.new_zeros((self.n_runs, *last_actions.shape[1:]))
+            s_all[rows], la_all[rows] = state, last_actions
+            return self.greedy_actions(s_all, la_all)[rows]
+        agents = {n[len("agents."):]: v for n, v in self._views(self.flat.detach(), self._online).items()
                   if n.startswith("agents.")}
         return self._greedy_fn(agents, state, last_actions)
 
@@ -193,93 +198,93 @@ class StackedLearner:
         runs = [i for i, b in enumerate(batches) if b is not None]
         if not runs:
             return [None] * self.n_runs
-        chosen = [batches[i] for i in runs]
-        assert all(b is not None for b in chosen)
-        if len({len(b) for b in chosen}) != 1:  # type: ignore[arg-type]
+        if len({len(batches[i]) for i in runs}) != 1:  # type: ignore[arg-type]
             raise ValueError("every run's batch must have the same size")
-        has_mask = any(b.mask is not None for b in chosen)  # type: ignore[union-attr]
-        tensors = [torch.stack([getattr(b, f) for b in chosen]) for f in _FIELDS]
+        # a run that sits out computes on a stand-in batch and is not stepped: every run's
+        # numbers come from the same R-run kernels whoever takes part (resume is exact)
+        full = [b if b is not None else batches[runs[0]] for b in batches]
+        has_mask = any(b.mask is not None for b in full)  # type: ignore[union-attr]
+        tensors = [torch.stack([getattr(b, f) for b in full]) for f in _FIELDS]
         if has_mask:
             tensors.append(torch.stack([b.mask if b.mask is not None else torch.ones(len(b))
-                                        for b in chosen]))  # type: ignore[union-attr]
-        a = len(runs)
+                                        for b in full]))  # type: ignore[union-attr]
         self._learners[0]._check_batch(TransitionBatch(
             *(t.reshape(-1, *t.shape[2:]) for t in tensors[:7])))
-        every = a == self.n_runs
-        idx = torch.tensor(runs)
-        flat = self.flat if every else self.flat[idx]
-        target = self.target_flat if every else self.target_flat[idx]
-        params = {**self._views(flat, self._online), **self._views(target, self._target)}
+        params = {**self._views(self.flat, self._online),
+                  **self._views(self.target_flat, self._target)}
         loss, metrics = self._loss_fn(has_mask)(params, *tensors)
         self.flat.grad = None
-        loss.sum().backward()
-        grad = self.flat.grad if every else self.flat.grad[idx]
-        grad_norm = self._step(runs, grad)
+        if len(runs) == self.n_runs:
+            loss.sum().backward()
+        else:
+            on = torch.zeros(self.n_runs)
+            on[runs] = 1.0
+            (loss * on).sum().backward()
+        grad_norm = self._step(runs, self.flat.grad)
         cols = {"loss": loss.detach(), **{k: metrics.pop(k) for k in
                                           ("td_loss", "q_tot_mean", "target_mean", "td_abs_mean")},
                 "grad_norm": grad_norm, **metrics}
         values = {k: v.tolist() for k, v in cols.items()}
         out: list[dict[str, float] | None] = [None] * self.n_runs
-        for j, i in enumerate(runs):
-            out[i] = {k: float(v[j]) for k, v in values.items()}
+        for i in runs:
+            out[i] = {k: float(v[i]) for k, v in values.items()}
         return out
 
     @torch.no_grad()
     def _step(self, runs: list[int], grad: torch.Tensor) -> torch.Tensor:
-        """Clip each run's gradient by its own norm, then its optimiser step and its target
-        update. ``grad (R', P)`` of ``runs``; returns the norms before clipping ``(R',)``."""
+        """Clip each run's gradient by its own norm, then the optimiser step and the target
+        update of the runs ``runs``. ``grad (R, P)``; returns every run's norm before
+        clipping ``(R,)``."""
         cfg = self.config
-        every = len(runs) == self.n_runs
-        idx = torch.tensor(runs)
         # clip_grad_norm_'s arithmetic per run: the norm of the per-parameter norms
-        o, r = self._offsets, grad.shape[0]
+        o = self._offsets
         per_param = torch.stack([torch.linalg.vector_norm(grad[:, o[i]:o[i + 1]], dim=1)
                                  for i in range(len(self._online))], dim=1)
         norm = torch.linalg.vector_norm(per_param, dim=1)
         coef = (cfg.grad_clip_norm / (norm + 1e-6)).clamp(max=1.0)
         g = grad * coef.unsqueeze(1)
-        p = self.flat if every else self.flat[idx]
-        st = self._state if every else {k: v[idx] for k, v in self._state.items()}
         self.opt_steps[runs] += 1
-        steps = self.opt_steps[runs]
-        same = bool((steps == steps[0]).all())
-        if cfg.optimizer == "adam":
-            b1, b2 = _BETAS
-            st["exp_avg"].lerp_(g, 1 - b1)
-            st["exp_avg_sq"].mul_(b2).addcmul_(g, g, value=1 - b2)
-            denom = st["exp_avg_sq"].sqrt()
-            if same:  # torch's scalar arithmetic, bit for bit
-                bc1, bc2 = 1 - b1 ** float(steps[0]), 1 - b2 ** float(steps[0])
-                denom.div_(bc2**0.5).add_(cfg.adam_eps)
-                p.addcdiv_(st["exp_avg"], denom, value=-(cfg.lr / bc1))
-            else:
-                s64 = steps.astype(np.float64)
-                bc1 = torch.from_numpy(1 - b1**s64).float().unsqueeze(1)
-                bc2 = torch.from_numpy((1 - b2**s64) ** 0.5).float().unsqueeze(1)
-                denom.div_(bc2).add_(cfg.adam_eps)
-                p.add_(-(cfg.lr / bc1) * st["exp_avg"] / denom)
-        else:
-            a = cfg.rmsprop_alpha
-            st["square_avg"].mul_(a).addcmul_(g, g, value=1 - a)
-            p.addcdiv_(g, st["square_avg"].sqrt().add_(cfg.rmsprop_eps), value=-cfg.lr)
-        if not every:
+        groups: dict[int, list[int]] = {}
+        for i in runs:  # runs at the same step count share torch's scalar arithmetic
+            groups.setdefault(int(self.opt_steps[i]), []).append(i)
+        for step, rows in groups.items():
+            if len(rows) == self.n_runs:
+                self._optimizer_rows(step, self.flat, g, self._state)
+                continue
+            idx = torch.tensor(rows)
+            p, st = self.flat[idx], {k: v[idx] for k, v in self._state.items()}
+            self._optimizer_rows(step, p, g[idx], st)
             self.flat.index_copy_(0, idx, p)
             for k, v in st.items():
                 self._state[k].index_copy_(0, idx, v)
         self.n_updates[runs] += 1
         if cfg.target_tau is not None:
             tau = cfg.target_tau
-            if every:
-                self.target_flat.mul_(1.0 - tau).add_(self.flat, alpha=tau)
-            else:
-                self.target_flat.index_copy_(
-                    0, idx, self.target_flat[idx].mul_(1.0 - tau).add_(self.flat[idx], alpha=tau))
+            idx = torch.tensor(runs)
+            self.target_flat.index_copy_(
+                0, idx, self.target_flat[idx].mul_(1.0 - tau).add_(self.flat[idx], alpha=tau))
         else:
             due = [i for i in runs if self.n_updates[i] % cfg.target_update_interval == 0]
             if due:
                 d = torch.tensor(due)
                 self.target_flat.index_copy_(0, d, self.flat[d])
         return norm
+
+    def _optimizer_rows(self, step: int, p: torch.Tensor, g: torch.Tensor,
+                        st: dict[str, torch.Tensor]) -> None:
+        """torch's Adam / RMSprop (foreach, defaults otherwise) on rows at step ``step``."""
+        cfg = self.config
+        if cfg.optimizer == "adam":
+            b1, b2 = _BETAS
+            st["exp_avg"].lerp_(g, 1 - b1)
+            st["exp_avg_sq"].mul_(b2).addcmul_(g, g, value=1 - b2)
+            bc1, bc2 = 1 - b1**step, 1 - b2**step
+            denom = st["exp_avg_sq"].sqrt().div_(bc2**0.5).add_(cfg.adam_eps)
+            p.addcdiv_(st["exp_avg"], denom, value=-(cfg.lr / bc1))
+        else:
+            a = cfg.rmsprop_alpha
+            st["square_avg"].mul_(a).addcmul_(g, g, value=1 - a)
+            p.addcdiv_(g, st["square_avg"].sqrt().add_(cfg.rmsprop_eps), value=-cfg.lr)
 
     # ------------------------------------------------------------------ persistence
     @torch.no_grad()
