@@ -23,6 +23,12 @@ is the figure to report once those files exist.
     .venv/bin/python benchmarks/train_throughput.py
     .venv/bin/python benchmarks/train_throughput.py --mixers qmix,qplex --seconds 5
     .venv/bin/python benchmarks/train_throughput.py --data data.parquet --sim sim/
+    .venv/bin/python benchmarks/train_throughput.py --stacked 1,3,5
+
+``--stacked 1,3,5`` measures instead the aggregate gradient updates/s of R runs (seeds) of
+each mixer trained as one stacked model (:class:`vdmadrl.marl.vectorized.StackedLearner`,
+one ``vmap``-ed step for all R) against the same runs trained one after another (one
+``Learner`` at a time: its updates/s is the aggregate), and prints their ratio.
 """
 
 from __future__ import annotations
@@ -41,6 +47,7 @@ from vdmadrl.marl.games import ToyBatchedEnv
 from vdmadrl.marl.learner import Learner
 from vdmadrl.marl.mixers import MIXERS
 from vdmadrl.marl.online import rollout_round
+from vdmadrl.marl.vectorized import StackedLearner
 
 STATE_DIM = 15
 
@@ -110,6 +117,64 @@ def updates_per_s(learner: Learner, args: argparse.Namespace, state_dim: int) ->
     return n / w, n / max(time.process_time() - c0, 1e-9)
 
 
+def _filled_buffer(rng: np.random.Generator, state_dim: int, n_actions: int) -> ReplayBuffer:
+    m = 10_000
+    buf = ReplayBuffer(m, state_dim, 2)
+    buf.add(state=rng.standard_normal((m, state_dim)).astype(np.float32),
+            actions=rng.integers(0, n_actions, (m, 2)),
+            last_actions=rng.integers(0, n_actions, (m, 2)),
+            reward=rng.random(m).astype(np.float32),
+            next_state=rng.standard_normal((m, state_dim)).astype(np.float32),
+            terminated=np.zeros(m, bool), truncated=rng.random(m) < 0.01)
+    return buf
+
+
+def stacked_updates_per_s(name: str, n_runs: int, args: argparse.Namespace) -> tuple[float, float]:
+    """Aggregate updates/s (wall, CPU) of ``n_runs`` runs stacked: each has its own buffer and
+    replay generator, and one stacked step updates all of them."""
+    st = StackedLearner(n_agents=2, n_actions=args.levels, state_dim=STATE_DIM,
+                        config=LearnerConfig(mixer=name), seeds=range(n_runs))
+    rngs = [np.random.default_rng(r) for r in range(n_runs)]
+    bufs = [_filled_buffer(g, STATE_DIM, args.levels) for g in rngs]
+
+    def step() -> None:
+        st.update([b.sample(args.batch_size, g) for b, g in zip(bufs, rngs, strict=True)])
+
+    step()  # warm-up
+    n = 0
+    w0, c0 = time.perf_counter(), time.process_time()
+    while time.perf_counter() - w0 < args.seconds or n < 5:
+        step()
+        n += 1
+    w = time.perf_counter() - w0
+    return n_runs * n / w, n_runs * n / max(time.process_time() - c0, 1e-9)
+
+
+def stacked_main(args: argparse.Namespace) -> list[dict]:
+    sizes = [int(r) for r in args.stacked.split(",")]
+    print(f"vdmadrl stacked training throughput | aggregate gradient updates/s of R runs, wall "
+          f"(CPU) | minibatch {args.batch_size} | K={args.levels} | state {STATE_DIM} | torch "
+          f"{torch.__version__}, 1 thread | {platform.processor() or platform.machine()}")
+    head = f"{'mixer':8s} {'one after another':>19s}"
+    for r in sizes:
+        head += f" {'stacked R=' + str(r):>19s} {'ratio':>5s}"
+    print(head)
+    rows = []
+    for name in args.mixers.split(","):
+        learner = Learner(n_agents=2, n_actions=args.levels, state_dim=STATE_DIM,
+                          config=LearnerConfig(mixer=name), seed=0)
+        seq = updates_per_s(learner, args, STATE_DIM)
+        line = f"{name:8s} {seq[0]:8.1f} ({seq[1]:8.1f})"
+        row: dict = {"mixer": name, "sequential": seq}
+        for r in sizes:
+            up = stacked_updates_per_s(name, r, args)
+            row[f"stacked_{r}"] = up
+            line += f" {up[0]:8.1f} ({up[1]:8.1f}) {up[0] / seq[0]:5.2f}"
+        print(line, flush=True)
+        rows.append(row)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--mixers", default=",".join(MIXERS), help="comma-separated registry keys")
@@ -120,7 +185,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--case-len", type=int, default=200, help="steps per toy case")
     ap.add_argument("--data", type=Path, default=None, help="dataset Parquet (with --sim)")
     ap.add_argument("--sim", type=Path, default=None, help="simulator directory (with --data)")
+    ap.add_argument("--stacked", default=None, metavar="R,R,...",
+                    help="measure R runs trained as one stacked model vs one after another")
     args = ap.parse_args(argv)
+    if args.stacked is not None:
+        torch.set_num_threads(1)
+        return stacked_main(args)
     if (args.data is None) != (args.sim is None):
         ap.error("--data and --sim go together")
     for p in (args.data, args.sim):

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -119,7 +120,14 @@ class StackedLearner:
         with torch.no_grad():
             self.flat = torch.stack([self._row(lr, self._online) for lr in self._learners])
             self.target_flat = torch.stack([self._row(lr, self._target) for lr in self._learners])
-        self.flat.requires_grad_(True)
+        # per-parameter leaves that are views of the flat rows, with their gradients views of
+        # one flat gradient: backward accumulates in place, no (R, P) zeros per parameter
+        self.flat_grad = torch.zeros(r, p)
+        self._leaves = self._views(self.flat, self._online)
+        grads = self._views(self.flat_grad, self._online)
+        for n, v in self._leaves.items():
+            v.requires_grad_(True)
+            v.grad = grads[n]
         self._state = {k: torch.zeros(r, p) for k in self._opt_keys()}
         self.opt_steps = np.zeros(r, dtype=np.int64)
         self.n_updates = np.zeros(r, dtype=np.int64)
@@ -166,7 +174,7 @@ class StackedLearner:
             la_all = last_actions.new_zeros((self.n_runs, *last_actions.shape[1:]))
             s_all[rows], la_all[rows] = state, last_actions
             return self.greedy_actions(s_all, la_all)[rows]
-        agents = {n[len("agents."):]: v for n, v in self._views(self.flat.detach(), self._online).items()
+        agents = {n[len("agents."):]: v for n, v in self._views(self.flat, self._online).items()
                   if n.startswith("agents.")}
         return self._greedy_fn(agents, state, last_actions)
 
@@ -210,17 +218,14 @@ class StackedLearner:
                                         for b in full]))  # type: ignore[union-attr]
         self._learners[0]._check_batch(TransitionBatch(
             *(t.reshape(-1, *t.shape[2:]) for t in tensors[:7])))
-        params = {**self._views(self.flat, self._online),
-                  **self._views(self.target_flat, self._target)}
+        params = {**self._leaves, **self._views(self.target_flat, self._target)}
         loss, metrics = self._loss_fn(has_mask)(params, *tensors)
-        self.flat.grad = None
-        if len(runs) == self.n_runs:
-            loss.sum().backward()
-        else:
-            on = torch.zeros(self.n_runs)
-            on[runs] = 1.0
-            (loss * on).sum().backward()
-        grad_norm = self._step(runs, self.flat.grad)
+        self.flat_grad.zero_()
+        total = loss.sum() if len(runs) == self.n_runs else (loss * self._on(runs)).sum()
+        with warnings.catch_warnings():  # the grads are strided views of flat_grad, by design
+            warnings.filterwarnings("ignore", message="grad and param do not obey")
+            total.backward()
+        grad_norm = self._step(runs, self.flat_grad)
         cols = {"loss": loss.detach(), **{k: metrics.pop(k) for k in
                                           ("td_loss", "q_tot_mean", "target_mean", "td_abs_mean")},
                 "grad_norm": grad_norm, **metrics}
@@ -229,6 +234,11 @@ class StackedLearner:
         for i in runs:
             out[i] = {k: float(v[i]) for k, v in values.items()}
         return out
+
+    def _on(self, runs: list[int]) -> torch.Tensor:
+        on = torch.zeros(self.n_runs)
+        on[runs] = 1.0
+        return on
 
     @torch.no_grad()
     def _step(self, runs: list[int], grad: torch.Tensor) -> torch.Tensor:
