@@ -41,7 +41,13 @@ from torch.func import functional_call, vmap
 
 from vdmadrl.io import damaged, read_json, save_torch, write_json
 from vdmadrl.marl.buffer import ReplayBuffer, TransitionBatch, TransitionSet
-from vdmadrl.marl.config import LearnerConfig, OfflineConfig, OnlineConfig, TrainConfig, config_to_dict
+from vdmadrl.marl.config import (
+    LearnerConfig,
+    OfflineConfig,
+    OnlineConfig,
+    TrainConfig,
+    config_to_dict,
+)
 from vdmadrl.marl.learner import Learner, masked_q
 from vdmadrl.marl.online import (
     BatchedEnv,
@@ -100,6 +106,9 @@ class StackedLearner:
         seeds = [int(s) for s in seeds]
         if not seeds:
             raise ValueError("seeds must name at least one run")
+        if getattr(config, "bcq_threshold", None) is not None:
+            raise ValueError("bcq_threshold: the stacked learner does not train a BCQ behaviour "
+                             "model; train BCQ runs one by one (run_training)")
         self.n_agents, self.n_actions, self.state_dim = n_agents, n_actions, state_dim
         self.config, self.seeds = config, seeds
         self._learners = [Learner(n_agents=n_agents, n_actions=n_actions, state_dim=state_dim,
