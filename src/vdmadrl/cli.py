@@ -245,6 +245,9 @@ def sim_fit(
     concentrations: Annotated[str, typer.Option(
         help="where the env's CP/CE come from: nominal (the pump's Schnider/Minto on the doses) | "
              "model (the patient model, the paper's form)")] = "nominal",
+    ensemble: Annotated[int, typer.Option(
+        help="patient models in the ensemble: the model itself plus M-1 fitted on bootstrap "
+             "resamples of the training cases (train's env.ensemble draws from them)")] = 1,
 ) -> None:
     """Fit one patient model on the training split; save it with the state encoder and action levels."""
     from vdmadrl.config import ReproduceConfig
@@ -254,6 +257,7 @@ def sim_fit(
 
     _at_least(2, levels=levels)
     _at_least(0, seed=seed)
+    _at_least(1, ensemble=ensemble)
     levels = ReproduceConfig().n_levels if levels is None else levels
     params = _params(param)
     unknown = sorted(set(params) - {model})
@@ -261,7 +265,7 @@ def sim_fit(
         raise ValueError(f"--param given for {unknown}, but the model is {model!r}")
     check_writable(out, folder=True)
     path = fit_model(load_dataset(data), model, out, params=params.get(model), feature_set=feature_set,
-                     n_levels=levels, seed=seed, concentrations=concentrations)
+                     n_levels=levels, seed=seed, concentrations=concentrations, ensemble=ensemble)
     typer.echo(f"simulator: {path}")
 
 
@@ -341,6 +345,36 @@ def train_cmd(
     if bar is not None:
         bar.close()
     typer.echo(f"{res.n_updates} updates, {res.env_steps} env steps; run: {out}")
+
+
+@app.command("train-reference")
+@_user_errors
+def train_reference_cmd(
+    data: Annotated[Path, typer.Option(help="dataset from `vdmadrl data prepare`")],
+    sim: Annotated[Path, typer.Option(help="simulator folder from `vdmadrl sim fit`")],
+    algo: Annotated[str, typer.Option(help="d3rlpy learner over the joint action: dqn | "
+                                           "double_dqn | cql")] = "cql",
+    seed: Annotated[int, typer.Option(help="seed of the run")] = 0,
+    out: Annotated[Path, typer.Option(help="run folder")] = Path("reference"),
+    n_steps: Annotated[int | None, typer.Option(
+        help="gradient steps (default: ReferenceConfig's, 20000)")] = None,
+    log_every: Annotated[int | None, typer.Option(
+        help="steps per metrics.csv row (default: ReferenceConfig's, 1000)")] = None,
+) -> None:
+    """Offline reference: one d3rlpy learner over all (propofol, remifentanil) level pairs,
+    on the same training transitions as `train --mode offline`; `evaluate --run OUT` reads it."""
+    from vdmadrl.io import check_writable
+    from vdmadrl.marl.reference import ReferenceConfig, train_reference
+
+    _at_least(1, n_steps=n_steps, log_every=log_every)
+    _at_least(0, seed=seed)
+    check_writable(out, folder=True)
+    cfg = ReferenceConfig(algo=algo, **({} if n_steps is None else {"n_steps": n_steps}),
+                          **({} if log_every is None else {"log_every": log_every}))
+    with _progress(f"d3rlpy {algo}", unit="update") as bar:
+        train_reference(data, sim, out, algo=algo, seed=seed, config=cfg,
+                        progress=lambda done, total, info: bar(done, total))
+    typer.echo(f"{cfg.n_steps} updates; run: {out}")
 
 
 @app.command("evaluate")

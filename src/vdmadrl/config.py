@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import types
 import typing
 from collections.abc import Sequence
@@ -51,9 +52,19 @@ class ReproduceConfig:
             models on the doses and ``sim_model`` predicts the vital signs; ``"model"``:
             ``sim_model`` predicts all nine signals, the paper's form
             (:mod:`vdmadrl.sim.simulator`).
+        sim_ensemble: patient models fitted for the training simulator (1, the paper: the
+            model alone; M: plus M - 1 on bootstrap resamples of the training cases, for
+            ``train.env.ensemble``; :mod:`vdmadrl.sim.uncertainty`).
         n_levels: action levels per drug (including 0).
         mixers, modes, seeds: the training grid (7 x 2 x seeds runs per department).
         train: the training settings of every run (mixer, mode and seed filled in).
+        variants: the ablation grid (the ``robust`` preset): variant name -> ``{"set":
+            [...], "modes": [...]}``, ``set`` holding :func:`override` settings of ``train``
+            (``"inputs.stack=4"``) and ``modes`` the modes it applies to (default: all of
+            ``modes``). Every variant trains the ``mixers x modes x seeds`` grid with the same
+            child seeds as the others (paired across variants) and is evaluated on the same
+            patients. Empty (the default): one grid with ``train``, the paper's protocol.
+        ope: also run the off-policy evaluation (FQE/WIS) of every run.
         batch_cases: cases run in parallel in online training (1 = Algorithm 1 exactly).
         executor: ``"process"`` (a local process pool) or ``"ray"``.
         jobs: worker processes (``None``: one per core).
@@ -70,11 +81,14 @@ class ReproduceConfig:
     model_params: dict[str, dict[str, Any]] = field(default_factory=dict)
     sim_model: str = "rf"
     sim_concentrations: str = "nominal"
+    sim_ensemble: int = 1
     n_levels: int = 5
     mixers: tuple[str, ...] = paper_mixers()
     modes: tuple[str, ...] = ("online", "offline")
     seeds: tuple[int, ...] = (0,)
     train: TrainConfig = field(default_factory=TrainConfig)
+    variants: dict[str, dict[str, Any]] = field(default_factory=dict)
+    ope: bool = True
     batch_cases: int = 16
     executor: str = "process"
     jobs: int | None = None
@@ -102,13 +116,52 @@ class ReproduceConfig:
         bad = sorted(set(self.modes) - {"online", "offline"})
         if bad:
             raise ValueError(f"unknown modes {bad}; use online and/or offline")
-        for name, lo in (("synth_cases", 1), ("n_levels", 2), ("batch_cases", 1), ("seed", 0)):
+        for name, lo in (("synth_cases", 1), ("n_levels", 2), ("batch_cases", 1), ("seed", 0),
+                         ("sim_ensemble", 1)):
             if getattr(self, name) < lo:
                 raise ValueError(f"{name} must be >= {lo}, got {getattr(self, name)!r}")
+        if self.train.env.ensemble > self.sim_ensemble:
+            raise ValueError(f"train.env.ensemble={self.train.env.ensemble} needs sim_ensemble "
+                             f">= it, got {self.sim_ensemble}")
         if self.jobs is not None and self.jobs < 1:
             raise ValueError(f"jobs must be >= 1 or None, got {self.jobs!r}")
         if any(s < 0 for s in self.seeds):
             raise ValueError(f"seeds must be >= 0, got {self.seeds!r}")
+        self.variant_grid()  # every variant's settings must apply
+
+    def variant_grid(self) -> list[tuple[str, TrainConfig, tuple[str, ...], str]]:
+        """``(name, train config, modes, reference)`` of every variant; ``[("", train, modes,
+        "")]`` without variants (the plain grid). ``reference`` is a d3rlpy algorithm
+        (:mod:`vdmadrl.marl.reference`, offline only, one run per seed in place of the
+        mixers) or ``""``."""
+        if not self.variants:
+            return [("", self.train, tuple(self.modes), "")]
+        grid = []
+        for name, spec in self.variants.items():
+            if not re.fullmatch(r"[a-z0-9_]+", name):
+                raise ValueError(f"variant name {name!r}: use lowercase letters, digits and _")
+            if not isinstance(spec, dict) or set(spec) - {"set", "modes", "reference"}:
+                raise ValueError(f"variant {name!r}: expected {{'set': [...], 'modes': [...], "
+                                 f"'reference': ALGO}}, got {spec!r}")
+            reference = str(spec.get("reference", ""))
+            if reference and reference not in ("dqn", "double_dqn", "cql"):
+                raise ValueError(f"variant {name!r}: reference must be dqn, double_dqn or cql, "
+                                 f"got {reference!r}")
+            sets = spec.get("set", [])
+            if isinstance(sets, str) or not all(isinstance(x, str) for x in sets):
+                raise ValueError(f"variant {name!r}: 'set' must be a list of PATH=VALUE strings")
+            modes = tuple(m for m in spec.get("modes", self.modes) if m in self.modes)
+            if reference:
+                modes = tuple(m for m in modes if m == "offline")
+            bad = sorted(set(spec.get("modes", ())) - {"online", "offline"})
+            if bad:
+                raise ValueError(f"variant {name!r}: unknown modes {bad}")
+            try:
+                train = override(self.train, sets)
+            except ValueError as exc:
+                raise ValueError(f"variant {name!r}: {exc}") from None
+            grid.append((name, train, modes, reference))
+        return grid
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -150,10 +203,51 @@ def _presets() -> dict[str, ReproduceConfig]:
             synth_caseend_range_s=SYNTH["paper"].caseend_range_s, eval_cases=None,
             model_params={"rf": {"n_estimators": 100}}, seeds=(0, 1, 2),
             train=TrainConfig(online=OnlineConfig(n_epochs=10), tensorboard=False)),
+        # the ablation of the robust-agent options (docs/robust): the quick preset's cohorts
+        # and training, 3 mixers x 2 modes x 3 seeds per variant, judged on >= 100 true
+        # patients per department (the test split plus 120 extra evaluation patients)
+        "robust": ReproduceConfig(
+            preset="robust", synth_cases=SYNTH["quick"].n_cases,
+            synth_caseend_range_s=SYNTH["quick"].caseend_range_s, eval_cases=120,
+            compare_models=("rf",), model_params={"rf": {"n_estimators": 50}},
+            mixers=("vdn", "qmix", "ow_qmix"), seeds=(0, 1, 2), sim_ensemble=5, ope=False,
+            train=dataclasses.replace(quick_train, value_check_every=500),
+            variants=ROBUST_VARIANTS),
     }
 
 
-PRESETS = ("smoke", "quick", "paper")
+_ERROR_INPUTS = '["bis_error","bis_error_integral","bis_error_slope"]'
+_LONG = ["online.n_epochs=12", "offline.n_updates=12000"]
+ROBUST_VARIANTS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "inputs": {"set": [f"inputs.features={_ERROR_INPUTS}"]},
+    "stack4": {"set": ["inputs.stack=4"]},
+    "ensemble_mopo": {"set": ["env.ensemble=5", "env.mopo_lambda=5.0"], "modes": ["online"]},
+    "ensemble_morel": {"set": ["env.ensemble=5", "env.morel_threshold=5.0",
+                               "env.morel_penalty=-10.0"], "modes": ["online"]},
+    "residual_noise": {"set": ["env.residual_noise=true"], "modes": ["online"]},
+    "domain_rand": {"set": ["env.source=physiology"], "modes": ["online"]},
+    "mixed": {"set": ["env.source=mixed"], "modes": ["online"]},
+    "cql": {"set": ["learner.cql_alpha=1.0"], "modes": ["offline"]},
+    "bcq": {"set": ["learner.bcq_threshold=0.3"], "modes": ["offline"]},
+    "sigma10": {"set": ["env.reward_sigma=10.0"]},
+    "action_penalty": {"set": ["env.action_change_penalty=0.02"]},
+    "levels7": {"set": ["env.n_levels=7"]},
+    "per_kg": {"set": ["env.levels_per_kg=true"]},
+    "long": {"set": _LONG},
+    "best_online": {"set": [f"inputs.features={_ERROR_INPUTS}", "env.source=physiology",
+                            "env.reward_sigma=10.0", *_LONG], "modes": ["online"]},
+    "best_offline": {"set": [f"inputs.features={_ERROR_INPUTS}", "learner.cql_alpha=1.0",
+                             "env.reward_sigma=10.0", *_LONG], "modes": ["offline"]},
+    "d3rlpy_cql": {"reference": "cql"},
+    "d3rlpy_dqn": {"reference": "dqn"},
+}
+"""The ``robust`` preset's variants: the paper, each option of the robust-agent study alone,
+a combination per mode, and the d3rlpy references over the joint action (README, "Options
+for robust agents")."""
+
+
+PRESETS = ("smoke", "quick", "paper", "robust")
 
 
 def resolve(preset: str, *, settings: Sequence[str] = (), **overrides: Any) -> ReproduceConfig:

@@ -137,6 +137,86 @@ def test_learner_round_trip_through_the_stack(tmp_path):
         other.load_run(0, Learner.load(tmp_path / "m.pt").state_dict())
 
 
+@pytest.mark.parametrize("mixer", mixer_keys())
+def test_stacked_bcq_pair_matches_each_run_alone(mixer, clinician_set):
+    """BCQ (tau = 0.8, so the support filters levels: bcq_support < 1; grad_clip_norm 1, so
+    the behaviour model's clip acts) stacked: 60 updates of two seeds, run 1 sitting the
+    first 5 out and every 4th batch masked, equal each seed's
+    Learner in every metric (bcq_loss, bcq_support included), Q and behaviour parameters,
+    the behaviour model's Adam state, and the filtered greedy actions; the stacked run
+    round-trips through Learner.save / load_run."""
+    ts, _ = clinician_set
+    cfg = small(mixer, bcq_threshold=0.8, bcq_hidden=(16,), grad_clip_norm=1.0)
+    seeds = (3, 4)
+    alone = [Learner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seed=s) for s in seeds]
+    stacked = StackedLearner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=seeds)
+    rngs_alone = [np.random.default_rng(s) for s in seeds]
+    rngs_stacked = [np.random.default_rng(s) for s in seeds]
+    mask = torch.tensor([1.0, 0.0] * 8)
+
+    def draw(g: np.random.Generator, step: int) -> TransitionBatch:
+        b = ts.sample(16, g)
+        return dataclasses.replace(b, mask=mask) if step % 4 == 0 else b
+
+    support = []
+    for step in range(60):
+        on = [True, step >= 5]
+        want = [lr.update(draw(g, step)) if o else None
+                for lr, g, o in zip(alone, rngs_alone, on, strict=True)]
+        got = stacked.update([draw(g, step) if o else None
+                              for g, o in zip(rngs_stacked, on, strict=True)])
+        for w, g in zip(want, got, strict=True):
+            assert (w is None) == (g is None) and (w is None or close(w, g)), (step, w, g)
+        support += [w["bcq_support"] for w in want if w is not None]
+    assert min(support) < 0.9  # the filter is active
+    assert list(stacked.n_updates) == [60, 55] and list(stacked.b_steps) == [60, 55]
+    rng = np.random.default_rng(0)
+    s = torch.from_numpy(rng.standard_normal((2, 32, 3)).astype(np.float32))
+    la = torch.from_numpy(rng.integers(-1, 3, (2, 32, 2)))
+    greedy = stacked.greedy_actions(s, la)
+    for r, lr in enumerate(alone):
+        mine = stacked.learner(r)
+        for p, q in zip([*lr.params, *lr.behaviour.parameters()],
+                        [*mine.params, *mine.behaviour.parameters()], strict=True):
+            torch.testing.assert_close(p, q, rtol=1e-3, atol=1e-4)
+        want_opt = lr.behaviour_optimizer.state_dict()["state"]
+        got_opt = mine.behaviour_optimizer.state_dict()["state"]
+        assert want_opt.keys() == got_opt.keys()
+        for j in want_opt:
+            assert float(want_opt[j]["step"]) == float(got_opt[j]["step"])
+            torch.testing.assert_close(want_opt[j]["exp_avg_sq"], got_opt[j]["exp_avg_sq"],
+                                       rtol=1e-3, atol=1e-6)
+        assert torch.equal(greedy[r], lr.greedy_actions(s[r], la[r]))
+    assert not torch.allclose(stacked.b_flat[0], stacked.b_flat[1])
+
+
+def test_stacked_bcq_round_trip(tmp_path):
+    """A stacked BCQ run saved as a Learner and loaded into another stack carries its
+    behaviour model, its Adam state and step count; both continue alike."""
+    cfg = small("qmix", bcq_threshold=0.3, bcq_hidden=(16,))
+    rng = np.random.default_rng(1)
+    b = TransitionBatch.from_numpy(
+        state=rng.standard_normal((8, 3)), actions=rng.integers(0, 3, (8, 2)),
+        last_actions=rng.integers(-1, 3, (8, 2)), reward=rng.standard_normal(8),
+        next_state=rng.standard_normal((8, 3)), terminated=np.zeros(8, bool),
+        truncated=np.zeros(8, bool))
+    st = StackedLearner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[5, 6])
+    for _ in range(4):
+        st.update([b, b])
+    st.learner(1).save(tmp_path / "m.pt")
+    other = StackedLearner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[5, 6])
+    assert not torch.equal(other.b_flat[1], st.b_flat[1])
+    other.load_run(1, Learner.load(tmp_path / "m.pt").state_dict())
+    assert torch.equal(other.b_flat[1], st.b_flat[1]) and other.b_steps[1] == 4
+    for k in ("exp_avg", "exp_avg_sq"):
+        assert torch.equal(other._b_state[k][1], st._b_state[k][1])
+    assert st.update([None, b])[1] == other.update([None, b])[1]
+    plain = StackedLearner(n_agents=2, n_actions=3, state_dim=3, config=small("qmix"),
+                           seeds=[5, 6])
+    with pytest.raises(ValueError, match="bcq_threshold"):
+        plain.load_run(1, Learner.load(tmp_path / "m.pt").state_dict())
+
+
 def online_config(mixer: str, seed: int = 3) -> TrainConfig:
     return TrainConfig(
         mode="online", seed=seed, tensorboard=False, checkpoint_every=10,
@@ -205,6 +285,16 @@ def offline_config(mixer: str = "cw_qmix", seed: int = 5) -> TrainConfig:
     return TrainConfig(mode="offline", seed=seed, tensorboard=False, checkpoint_every=10,
                        learner=small(mixer, cql_alpha=0.1),
                        offline=OfflineConfig(n_updates=35, batch_size=16))
+
+
+def test_run_training_stacked_refuses_the_value_check(tmp_path, clinician_set):
+    """The value check is run_training's only: asking a stacked group for it is an error,
+    not a silently missing value_check.csv."""
+    ts, _ = clinician_set
+    cfgs = [dataclasses.replace(offline_config(seed=s), value_check_every=5) for s in (5, 6)]
+    with pytest.raises(ValueError, match="value_check_every"):
+        run_training_stacked(cfgs, [tmp_path / "a", tmp_path / "b"], transitions=ts,
+                             n_actions=3)
 
 
 def test_run_training_stacked_writes_each_runs_files(tmp_path, clinician_set):

@@ -46,7 +46,8 @@ import pandas as pd
 
 from vdmadrl.signals import PUMP_MAX_ML_PER_STEP, STEP_S, SYRINGE_CONC
 from vdmadrl.sim.features import STATE_INDEX
-from vdmadrl.sim.spaces import ActionLevels
+from vdmadrl.sim.levels import load_run_levels
+from vdmadrl.sim.spaces import NO_PREVIOUS_ACTION, ActionLevels
 
 __all__ = [
     "ClinicianAdapter",
@@ -57,7 +58,6 @@ __all__ = [
     "Policy",
     "PolicyMeta",
     "ReplayPolicy",
-    "groups_by_value",
 ]
 
 log = logging.getLogger(__name__)
@@ -146,23 +146,51 @@ class GreedyAgentPolicy:
         learner: a :class:`~vdmadrl.marl.learner.Learner` (anything with
             ``greedy_actions(state (B, S) tensor, last_actions (B, N) tensor) -> (B, N)``).
         meta: its labels.
+        levels: None (default): the agents act on the simulator's levels and output level
+            indices (``output = "levels"``). Else the run's own levels
+            (:mod:`vdmadrl.sim.levels`, ``levels.json`` of the run): the agents output mL
+            (``output = "ml"``), the dose of each greedy level (per-kg levels times the
+            slot's weight), which the env gives as such; the evaluation's reward and metrics
+            are the same as for any policy.
+
+        inputs: the run's extra agent inputs (a :class:`~vdmadrl.sim.inputs.AgentInputs`;
+            None: the encoded state alone, the paper's agents). The policy keeps their running
+            state: reset at :meth:`reset` from ``obs.state_raw``, advanced at every
+            :meth:`act` for the slots that stepped, so the agents see what they were trained on.
 
     The agents' "previous action" input is the env's (``obs.last_actions``), which starts at
-    :data:`~vdmadrl.sim.spaces.NO_PREVIOUS_ACTION` as in training.
+    :data:`~vdmadrl.sim.spaces.NO_PREVIOUS_ACTION` as in training; with their own levels it
+    is their own last level (from the same start), not the env's nearest simulator level.
     """
 
     output: Literal["levels", "ml"] = "levels"
 
-    def __init__(self, learner: Any, meta: PolicyMeta) -> None:
+    def __init__(self, learner: Any, meta: PolicyMeta, *, inputs: Any = None,
+                 levels: ActionLevels | None = None) -> None:
         self.learner = learner
         self.meta = meta
+        self.inputs = None if inputs is None or inputs.is_identity else inputs
+        want = getattr(learner, "state_dim", None)
+        if self.inputs is not None and want is not None and self.inputs.dim() != want:
+            raise ValueError(f"inputs give {self.inputs.dim()} numbers per observation but the "
+                             f"learner's state_dim is {want}")
+        self._obs: np.ndarray | None = None
+        self.levels = levels
+        if levels is not None:
+            k = getattr(learner, "n_actions", levels.n_levels)
+            if k != levels.n_levels:
+                raise ValueError(f"{meta.name}: the learner has {k} action levels, its levels "
+                                 f"{levels.n_levels}")
+            self.output = "ml"
+        self._last = np.zeros((0, 2), dtype=np.int64)
 
     @classmethod
     def from_run(cls, run_dir: str | Path, *, name: str | None = None) -> GreedyAgentPolicy:
         """Load ``run_dir/model.pt`` and label it from ``run_dir/config.json`` (the files of
         :func:`vdmadrl.marl.train.run_training`): ``"<mixer>/<mode>/seed<seed>"``, where the
         seed is the run's replicate label in ``inputs.json`` when there is one (a run of the
-        ``reproduce`` grid trains with a child seed of the master seed)."""
+        ``reproduce`` grid trains with a child seed of the master seed), prefixed by
+        ``"<variant>:"`` for a run of an ablation variant."""
         from vdmadrl.marl.learner import Learner
 
         run_dir = Path(run_dir)
@@ -173,21 +201,61 @@ class GreedyAgentPolicy:
         cfg = json.loads(cfg_path.read_text())
         mixer, mode, seed = cfg["learner"]["mixer"], cfg["mode"], int(cfg["seed"])
         inputs = run_dir / "inputs.json"
+        variant = ""
         if inputs.exists():  # a run of a grid is labelled by its replicate, not its child seed
-            seed = int(json.loads(inputs.read_text()).get("replicate", seed))
-        meta = PolicyMeta(name or f"{mixer}/{mode}/seed{seed}", mixer=mixer, mode=mode, seed=seed)
-        return cls(Learner.load(model), meta)
+            info = json.loads(inputs.read_text())
+            seed = int(info.get("replicate", seed))
+            variant = str(info.get("variant", ""))
+        label = f"{variant}:{mixer}/{mode}/seed{seed}" if variant else f"{mixer}/{mode}/seed{seed}"
+        meta = PolicyMeta(name or label, mixer=mixer, mode=mode, seed=seed)
+        return cls(Learner.load(model), meta, inputs=_run_inputs(cfg),
+                   levels=load_run_levels(run_dir))
 
     def reset(self, obs: Observation) -> None:
-        pass
+        self._last = np.full((obs.batch_size, 2), NO_PREVIOUS_ACTION, dtype=np.int64)
+        if self.inputs is not None:
+            self._obs = self.inputs.reset(obs.state_raw, obs.state)
+            self._step, self._active = obs.step.copy(), obs.active.copy()
 
     def act(self, obs: Observation) -> np.ndarray:
         import torch
 
+        state = obs.state
+        if self.inputs is not None:
+            if self._obs is None or len(self._obs) != obs.batch_size:
+                raise RuntimeError("GreedyAgentPolicy.act before reset")
+            # a slot moved on when it was active at the previous observation and time passed
+            stepped = self._active & (obs.step != self._step)
+            if stepped.any():
+                self._obs = self.inputs.observe(obs.state_raw, obs.state, stepped)
+            self._step, self._active = obs.step.copy(), obs.active.copy()
+            state = self._obs
+        if self.levels is not None and self._last.shape != (obs.batch_size, 2):
+            raise RuntimeError("GreedyAgentPolicy.act before reset")
+        last = obs.last_actions if self.levels is None else self._last
         with torch.no_grad():
-            a = self.learner.greedy_actions(torch.from_numpy(np.asarray(obs.state, np.float32)),
-                                            torch.from_numpy(np.asarray(obs.last_actions, np.int64)))
-        return np.asarray(a.cpu().numpy(), dtype=np.int64)
+            a = self.learner.greedy_actions(torch.from_numpy(np.asarray(state, np.float32)),
+                                            torch.from_numpy(np.asarray(last, np.int64)))
+        a = np.asarray(a.cpu().numpy(), dtype=np.int64)
+        if self.levels is None:
+            return a
+        self._last = np.where(np.asarray(obs.active)[:, None], a, self._last)
+        if self.levels.per_kg:
+            return self.levels.doses(a, weight_kg=obs.state_raw[:, _WEIGHT])
+        return self.levels.doses(a)
+
+
+def _run_inputs(cfg: dict[str, Any]) -> Any:
+    """The :class:`~vdmadrl.sim.inputs.AgentInputs` of a run's ``config.json`` (None when it
+    has none or they are the paper's: the encoded state alone)."""
+    from vdmadrl.marl.config import InputsConfig, config_from_dict
+    from vdmadrl.sim.inputs import AgentInputs
+
+    if not cfg.get("inputs"):
+        return None
+    inputs = AgentInputs.from_config(config_from_dict(InputsConfig, cfg["inputs"],
+                                                      _where="inputs"))
+    return None if inputs.is_identity else inputs
 
 
 # ---------------------------------------------------------------------------------------------
@@ -331,22 +399,15 @@ class PIDPolicy:
 # ---------------------------------------------------------------------------------------------
 
 
-def groups_by_value(values: np.ndarray) -> list[np.ndarray]:
-    """Indices of equal values, one array per distinct value (in sorted value order)."""
-    values = np.asarray(values)
-    _, inv = np.unique(values, return_inverse=True)
-    return [np.flatnonzero(inv == k) for k in range(int(inv.max()) + 1)] if values.size else []
-
-
 class ClinicianAdapter:
     """The synthetic clinician with its TCI pumps as a :class:`Policy` (outputs mL).
 
     Wraps the physiology's :class:`~vdmadrl.physiology.clinician.ClinicianPolicy` (the
     rule-based clinician setting effect-site targets, plus its propofol and remifentanil
     Orchestra pumps): anything with ``reset()`` and ``act(t_s: float, bis, mbp, hr, dt_s)
-    -> (ppf_ml (n,), rftn_ml (n,))``. That object runs one clock for its cases, so the
-    adapter builds one per group of cases whose first record is at the same time (usually
-    one per case) with ``make(case_ids)``, and calls it with the monitored BIS, MAP and HR.
+    -> (ppf_ml (n,), rftn_ml (n,))``, ``t_s`` a float or each case's own time ``(n,)``. The
+    adapter builds one for the batch with ``make(case_ids)`` and calls it with each case's
+    time and the monitored BIS, MAP and HR.
 
     Args:
         make: ``make(case_ids (n,)) -> ClinicianPolicy`` for those cases, in that order
@@ -363,7 +424,7 @@ class ClinicianAdapter:
         self.make = make
         self.meta = meta or PolicyMeta("clinician")
         self.dt_s = float(dt_s)
-        self._parts: list[tuple[np.ndarray, Any]] = []
+        self._policy: Any = None
 
     @classmethod
     def from_true_patients(cls, true_patients: pd.DataFrame,
@@ -399,23 +460,17 @@ class ClinicianAdapter:
         return cls(make, meta)
 
     def reset(self, obs: Observation) -> None:
-        self._parts = []
-        for idx in groups_by_value(obs.t_s):
-            pol = self.make(obs.caseid[idx].copy())
-            pol.reset()
-            self._parts.append((idx, pol))
+        self._policy = self.make(obs.caseid.copy())
+        self._policy.reset()
 
     def act(self, obs: Observation) -> np.ndarray:
-        if not self._parts:
+        if self._policy is None:
             raise RuntimeError("ClinicianAdapter.act before reset")
         s = obs.state_raw
-        out = np.zeros((obs.batch_size, 2))
-        for idx, pol in self._parts:
-            t = float(obs.t_s[idx[0]])
-            ppf, rftn = pol.act(t, s[idx, _BIS], s[idx, STATE_INDEX["mbp"]],
-                                s[idx, STATE_INDEX["hr"]], dt_s=self.dt_s)
-            out[idx, 0], out[idx, 1] = ppf, rftn
-        return out
+        ppf, rftn = self._policy.act(np.asarray(obs.t_s, dtype=np.float64), s[:, _BIS],
+                                     s[:, STATE_INDEX["mbp"]], s[:, STATE_INDEX["hr"]],
+                                     dt_s=self.dt_s)
+        return np.column_stack([ppf, rftn])
 
 
 # ---------------------------------------------------------------------------------------------

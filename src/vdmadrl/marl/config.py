@@ -78,6 +78,14 @@ class LearnerConfig:
     paper's plain TD loss."""
     max_joint_actions: int = 4096
     """Guard for enumerating the K**N joint actions (CQL penalty, joint Q tables)."""
+    bcq_threshold: float | None = None
+    """Discrete BCQ (Fujimoto et al. 2019, "Benchmarking batch deep RL algorithms on Atari"):
+    tau in [0, 1]. A behaviour model per agent, pi_b(u_i | s), learns the recorded actions by
+    cross-entropy; only levels with ``pi_b(u|s) / max_u pi_b(u|s) >= tau`` may be chosen by
+    the TD target's argmax and by :meth:`~vdmadrl.marl.learner.Learner.greedy_actions`.
+    None: no behaviour model, the paper's learner (0 trains one but filters nothing)."""
+    bcq_hidden: tuple[int, ...] = (64,)
+    """Hidden widths of each agent's behaviour model (ReLU; used when bcq_threshold is set)."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.gamma <= 1.0:
@@ -103,6 +111,10 @@ class LearnerConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if any(h < 1 for h in self.agent_hidden):
             raise ValueError(f"agent_hidden widths must be >= 1, got {self.agent_hidden}")
+        if self.bcq_threshold is not None and not 0.0 <= self.bcq_threshold <= 1.0:
+            raise ValueError(f"bcq_threshold must be in [0, 1] or None, got {self.bcq_threshold}")
+        if any(h < 1 for h in self.bcq_hidden):
+            raise ValueError(f"bcq_hidden must be widths >= 1, got {self.bcq_hidden}")
         if self.n_actions_per_agent is not None and any(k < 1 for k in self.n_actions_per_agent):
             raise ValueError(f"n_actions_per_agent must be >= 1, got {self.n_actions_per_agent}")
 
@@ -182,7 +194,8 @@ class InputsConfig:
     """
 
     features: tuple[str, ...] = ()
-    """Any of :data:`AGENT_INPUTS`, appended in this order to the encoded state."""
+    """Any of :data:`AGENT_INPUTS`, appended in this order to the encoded state (definitions
+    and scales: :mod:`vdmadrl.sim.inputs`)."""
     stack: int = 1
     """Observations (state plus features) of the last ``stack`` steps, concatenated (1: the
     current one only); steps before the case's first record repeat the first."""
@@ -210,7 +223,8 @@ class TrainEnvConfig:
     """Online episodes run in: ``"model"`` (the fitted patient model, the paper),
     ``"physiology"`` (the physiology engine on virtual patients drawn from the population
     priors, with surgical stimulation and monitor noise, never a test case's true patient:
-    domain randomization) or ``"mixed"`` (each round in one or the other)."""
+    domain randomization, :mod:`vdmadrl.sim.randomized`) or ``"mixed"`` (each round in one
+    or the other). Offline runs ignore it: their data are the record."""
     physiology_fraction: float = 0.5
     """``"mixed"``: the probability that a round of episodes runs in the physiology engine."""
     ensemble: int = 1
@@ -248,6 +262,12 @@ class TrainEnvConfig:
             raise ValueError(f"mopo_lambda must be >= 0, got {self.mopo_lambda}")
         if (self.mopo_lambda > 0 or self.morel_threshold is not None) and self.ensemble < 2:
             raise ValueError("mopo_lambda and morel_threshold need an ensemble (ensemble >= 2)")
+        if self.source != "model" and (self.mopo_lambda > 0 or self.morel_threshold is not None):
+            raise ValueError("mopo_lambda and morel_threshold need source='model' (the "
+                             "physiology engine has no ensemble to disagree)")
+        if self.source == "physiology" and (self.ensemble > 1 or self.residual_noise):
+            raise ValueError("ensemble and residual_noise change the learned model; with "
+                             "source='physiology' there is none")
         if self.morel_threshold is not None and not self.morel_threshold > 0:
             raise ValueError(f"morel_threshold must be > 0 or None, got {self.morel_threshold}")
         _positive("reward_sigma", self.reward_sigma)
@@ -273,12 +293,23 @@ class TrainConfig:
     """Gradient steps between resumable checkpoints (online: checked after each round)."""
     tensorboard: bool = True
     """Also write TensorBoard events when ``tensorboard`` is importable."""
+    value_check_every: int = 0
+    """Every this many gradient steps, roll the greedy policy (epsilon 0) out from the first
+    record of ``value_check_cases`` training cases and log the online Q_tot(s_0, u_0) against
+    the discounted return it then earns (``value_check.csv``, :mod:`vdmadrl.marl.value_check`);
+    0 (default): never."""
+    value_check_cases: int = 8
+    """Training cases of the value check: the first ones by case id (a fixed set)."""
 
     def __post_init__(self) -> None:
         if self.mode not in ("online", "offline"):
             raise ValueError(f"mode must be 'online' or 'offline', got {self.mode!r}")
         if self.checkpoint_every < 1:
             raise ValueError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
+        if self.value_check_every < 0:
+            raise ValueError(f"value_check_every must be >= 0, got {self.value_check_every}")
+        if self.value_check_cases < 1:
+            raise ValueError(f"value_check_cases must be >= 1, got {self.value_check_cases}")
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
 

@@ -15,7 +15,17 @@ select the loss terms; nothing here branches on a mixer's name:
 * ``has_state_value`` (QTRAN): the output is Q_jt; add ``L_opt`` and ``L_nopt`` (Q_jt detached
   inside), which are the only terms that train the agents and V_jt;
 * ``cql_alpha > 0``: add the joint CQL penalty over all ``K**N`` joint actions (and on Q* when
-  the mixer has one).
+  the mixer has one);
+* ``bcq_threshold`` set (discrete BCQ, Fujimoto et al. 2019): a behaviour model per agent
+  (:class:`~vdmadrl.marl.networks.AgentQNetworks` with logits for outputs) learns the recorded
+  actions by cross-entropy, with its own optimiser and clip so the Q update is untouched; the
+  argmax that picks ``u'`` in the target, and :meth:`Learner.greedy_actions`, only range over
+  the levels with ``pi_b(u|s) / max_u pi_b(u|s) >= tau`` (:meth:`Learner.support`, which
+  :func:`td_loss` takes as its ``allowed`` mask; the behaviour model's own step is in
+  :meth:`Learner.update`, after the Q step, on the support it computed before it). The
+  per-agent maxima that define Q_tot (QPLEX's ``max_agent_qs``) and the mixers' own greedy
+  actions at ``s`` (WQMIX's weights, QTRAN's ``L_opt``) stay unfiltered: they are part of
+  the mixer's definition of Q_tot, not of the policy.
 
 Then Adam (or RMSprop), grad-norm clip over all trained parameters, and a hard target copy
 every ``target_update_interval`` gradient steps or Polyak averaging with ``target_tau``.
@@ -24,6 +34,7 @@ every ``target_update_interval`` gradient steps or Polyak averaging with ``targe
 from __future__ import annotations
 
 import copy
+import math
 from pathlib import Path
 from typing import Any
 
@@ -37,14 +48,38 @@ from vdmadrl.marl.config import LearnerConfig, config_from_dict, config_to_dict
 from vdmadrl.marl.mixers import Mixer, make_mixer, mixer_class
 from vdmadrl.marl.networks import AgentQNetworks
 
-__all__ = ["Learner", "LearnerNets", "masked_q", "mix_all", "one_hot", "td_loss"]
+__all__ = ["Learner", "LearnerNets", "bcq_behaviour_loss", "bcq_support", "masked_q", "mix_all",
+           "one_hot", "td_loss"]
 
 _FORMAT = 1
 
 
-def masked_q(q: torch.Tensor, avail_actions: torch.Tensor) -> torch.Tensor:
-    """``q (B, N, K)`` with unavailable (padded) levels ``avail_actions (N, K)`` at -inf."""
-    return q.masked_fill(~avail_actions, float("-inf"))
+def masked_q(q: torch.Tensor, avail_actions: torch.Tensor,
+             allowed: torch.Tensor | None = None) -> torch.Tensor:
+    """``q (B, N, K)`` with unavailable (padded) levels ``avail_actions (N, K)``, and those
+    outside ``allowed (B, N, K)`` bool when given, at -inf (for max/argmax)."""
+    keep = avail_actions if allowed is None else avail_actions & allowed
+    return q.masked_fill(~keep, float("-inf"))
+
+
+def bcq_support(logits: torch.Tensor, avail_actions: torch.Tensor, threshold: float) -> torch.Tensor:
+    """Discrete BCQ's allowed levels ``(B, N, K)`` bool from the behaviour model's logits
+    ``(B, N, K)`` (padded levels at -inf): ``pi_b(u|s) / max_u pi_b(u|s) >= tau``, computed
+    as ``logit_u - max_u logit_u >= log tau`` (the softmax normaliser cancels; tau = 0 allows
+    every available level). Each agent's most likely level is always allowed; padded levels
+    ``~avail_actions (N, K)`` never are."""
+    log_tau = math.log(threshold) if threshold > 0 else float("-inf")
+    return ((logits - logits.max(dim=-1, keepdim=True).values) >= log_tau) & avail_actions
+
+
+def bcq_behaviour_loss(logits: torch.Tensor, actions: torch.Tensor,
+                       mask: torch.Tensor | None = None) -> torch.Tensor:
+    """The behaviour model's cross-entropy on the recorded actions: logits ``(B, N, K)``
+    (padded levels at -inf), ``actions (B, N)`` -> ``mean_b sum_i -log pi_b(a_i | s)``
+    (masked mean over samples), a scalar."""
+    logp = torch.log_softmax(logits, dim=-1)                                # (B, N, K)
+    nll = -logp.gather(2, actions.unsqueeze(2)).squeeze(2).sum(dim=1)       # (B,)
+    return losses.masked_mean(nll, mask)
 
 
 def one_hot(actions: torch.Tensor, n_actions: int) -> torch.Tensor:
@@ -93,7 +128,8 @@ class LearnerNets(nn.Module):
 
 def td_loss(nets: LearnerNets, batch: TransitionBatch, *, config: LearnerConfig,
             mixer_cls: type[Mixer], avail_actions: torch.Tensor,
-            joint: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+            allowed: torch.Tensor | None = None, joint: torch.Tensor | None = None
+            ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The loss of one gradient step (a pure function of the networks' parameters and the
     batch; the module docstring lists its terms). No ``.item()``, no data-dependent control
     flow: it also runs under ``torch.func.vmap`` over stacked parameters.
@@ -104,6 +140,8 @@ def td_loss(nets: LearnerNets, batch: TransitionBatch, *, config: LearnerConfig,
         config: the learner configuration.
         mixer_cls: the mixer's class (its capability flags pick the loss terms).
         avail_actions: ``(N, K)`` bool, the available levels of each agent.
+        allowed: ``(B, N, K)`` bool, the levels the argmax that picks ``u'`` at ``s'`` may
+            choose (BCQ's support, :func:`bcq_support`); None: every available level.
         joint: ``(J, N)`` all joint actions (needed when ``config.cql_alpha > 0``).
     Returns:
         ``(loss, metrics)``: the scalar loss (with its graph) and scalar metric tensors
@@ -124,7 +162,7 @@ def td_loss(nets: LearnerNets, batch: TransitionBatch, *, config: LearnerConfig,
     with torch.no_grad():
         q2_target = target_agents(s2, a)                         # agents' input at t+1: u_t
         q2_select = agents(s2, a) if cfg.double_q else q2_target
-        greedy_next = masked_q(q2_select, avail_actions).argmax(dim=-1)
+        greedy_next = masked_q(q2_select, avail_actions, allowed).argmax(dim=-1)
         if cls.has_central_q:
             next_value = target_mixer.central_q(s2, a, greedy_next)
         else:
@@ -236,11 +274,38 @@ class Learner:
                                                  foreach=True)
         self.n_updates = 0
         self._joint: torch.Tensor | None = None
+        self.behaviour: AgentQNetworks | None = None
+        self.behaviour_optimizer: torch.optim.Optimizer | None = None
+        if config.bcq_threshold is not None:  # after the Q nets: their init is unchanged
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(seed + 1)
+                self.behaviour = AgentQNetworks(n_agents, state_dim, n_actions,
+                                                hidden=config.bcq_hidden,
+                                                share_params=config.share_agent_params)
+            self.behaviour_optimizer = torch.optim.Adam(self.behaviour.parameters(), lr=config.lr,
+                                                        eps=config.adam_eps, foreach=True)
 
     # ------------------------------------------------------------------ acting
-    def _masked(self, q: torch.Tensor) -> torch.Tensor:
-        """``q (B, N, K)`` with unavailable (padded) levels at -inf, for max/argmax."""
-        return masked_q(q, self.avail_actions)
+    def _masked(self, q: torch.Tensor, allowed: torch.Tensor | None = None) -> torch.Tensor:
+        """``q (B, N, K)`` with unavailable (padded) levels, and those outside ``allowed
+        (B, N, K)`` when given, at -inf, for max/argmax."""
+        return masked_q(q, self.avail_actions, allowed)
+
+    def behaviour_logits(self, state: torch.Tensor, last_actions: torch.Tensor) -> torch.Tensor:
+        """Behaviour model's logits ``(B, S), (B, N) -> (B, N, K)``, padded levels at -inf
+        (``log_softmax`` of them is ``log pi_b(u_i | s)``)."""
+        if self.behaviour is None:
+            raise ValueError("this learner has no behaviour model (LearnerConfig.bcq_threshold is None)")
+        return self._masked(self.behaviour(state, last_actions))
+
+    @torch.no_grad()
+    def support(self, state: torch.Tensor, last_actions: torch.Tensor) -> torch.Tensor | None:
+        """BCQ's allowed levels ``(B, N, K)`` bool, :func:`bcq_support` of the behaviour
+        model's logits at ``(state, last_actions)``; None when BCQ is off."""
+        tau = self.config.bcq_threshold
+        if tau is None:
+            return None
+        return bcq_support(self.behaviour_logits(state, last_actions), self.avail_actions, tau)
 
     def agent_qs(self, state: torch.Tensor, last_actions: torch.Tensor, *,
                  target: bool = False) -> torch.Tensor:
@@ -249,8 +314,10 @@ class Learner:
 
     @torch.no_grad()
     def greedy_actions(self, state: torch.Tensor, last_actions: torch.Tensor) -> torch.Tensor:
-        """Decentralised greedy actions: each agent's argmax over its available levels, ``(B, N)``."""
-        return self._masked(self.agents(state, last_actions)).argmax(dim=-1)
+        """Decentralised greedy actions: each agent's argmax over its available levels (and,
+        with BCQ, over its supported levels only, :meth:`support`), ``(B, N)``."""
+        q = self.agents(state, last_actions)
+        return self._masked(q, self.support(state, last_actions)).argmax(dim=-1)
 
     # ------------------------------------------------------------------ joint tables
     def joint_actions(self) -> torch.Tensor:
@@ -306,11 +373,15 @@ class Learner:
 
         Metrics: ``loss`` (total), ``td_loss``, ``q_tot_mean``, ``target_mean``,
         ``td_abs_mean``, ``grad_norm`` (before clipping), plus ``central_loss`` and
-        ``weight_mean`` (WQMIX), ``opt_loss`` and ``nopt_loss`` (QTRAN), ``cql_penalty``.
+        ``weight_mean`` (WQMIX), ``opt_loss`` and ``nopt_loss`` (QTRAN), ``cql_penalty``,
+        ``bcq_loss`` (the behaviour model's cross-entropy, before its step) and
+        ``bcq_support`` (mean fraction of the available levels allowed at ``s'``).
         """
         self._check_batch(batch)
+        s, a, la, s2, mask = batch.state, batch.actions, batch.last_actions, batch.next_state, batch.mask
+        allowed_next = self.support(s2, a)                           # None without BCQ
         loss, metrics = td_loss(self.nets, batch, config=self.config, mixer_cls=self.mixer_cls,
-                                avail_actions=self.avail_actions,
+                                avail_actions=self.avail_actions, allowed=allowed_next,
                                 joint=self.joint_actions() if self.config.cql_alpha > 0 else None)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -318,13 +389,29 @@ class Learner:
         self.optimizer.step()
         self.n_updates += 1
         self._update_targets()
+        if self.behaviour is not None:
+            metrics.update(self._update_behaviour(s, la, a, mask, allowed_next))
 
         out = {"loss": float(loss.detach()), "td_loss": float(metrics.pop("td_loss")),
                "q_tot_mean": float(metrics.pop("q_tot_mean")),
                "target_mean": float(metrics.pop("target_mean")),
                "td_abs_mean": float(metrics.pop("td_abs_mean")), "grad_norm": float(grad_norm)}
-        out.update({k: float(v) for k, v in metrics.items()})
+        out.update({k: float(v.detach()) for k, v in metrics.items()})
         return out
+
+    def _update_behaviour(self, s: torch.Tensor, la: torch.Tensor, a: torch.Tensor,
+                          mask: torch.Tensor | None,
+                          allowed_next: torch.Tensor) -> dict[str, torch.Tensor]:
+        """One cross-entropy step of the behaviour model on the recorded actions ``a (B, N)``
+        (:func:`bcq_behaviour_loss`)."""
+        assert self.behaviour is not None and self.behaviour_optimizer is not None
+        bc_loss = bcq_behaviour_loss(self.behaviour_logits(s, la), a, mask)
+        self.behaviour_optimizer.zero_grad(set_to_none=True)
+        bc_loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.behaviour.parameters(), self.config.grad_clip_norm)
+        self.behaviour_optimizer.step()
+        frac = allowed_next.sum(dim=(1, 2)).to(s.dtype) / self.avail_actions.sum()
+        return {"bcq_loss": bc_loss, "bcq_support": losses.masked_mean(frac, mask)}
 
     @torch.no_grad()
     def _update_targets(self) -> None:
@@ -358,6 +445,9 @@ class Learner:
             "target_mixer": self.target_mixer.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "n_updates": self.n_updates,
+            **({} if self.behaviour is None else {
+                "behaviour": self.behaviour.state_dict(),
+                "behaviour_optimizer": self.behaviour_optimizer.state_dict()}),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -370,11 +460,17 @@ class Learner:
         if state["config"]["mixer"] != self.config.mixer:
             raise ValueError(f"checkpoint mixer {state['config']['mixer']!r} differs from "
                              f"{self.config.mixer!r}")
+        if (self.behaviour is None) != ("behaviour" not in state):
+            raise ValueError("checkpoint and learner differ in having a BCQ behaviour model "
+                             "(LearnerConfig.bcq_threshold)")
         self.agents.load_state_dict(state["agents"])
         self.mixer.load_state_dict(state["mixer"])
         self.target_agents.load_state_dict(state["target_agents"])
         self.target_mixer.load_state_dict(state["target_mixer"])
         self.optimizer.load_state_dict(state["optimizer"])
+        if self.behaviour is not None:
+            self.behaviour.load_state_dict(state["behaviour"])
+            self.behaviour_optimizer.load_state_dict(state["behaviour_optimizer"])
         self.n_updates = int(state["n_updates"])
 
     def save(self, path: str | Path) -> None:

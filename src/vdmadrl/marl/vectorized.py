@@ -18,6 +18,11 @@ Per run, exactly as :class:`~vdmadrl.marl.learner.Learner`:
   point, keeps its own bias correction);
 * hard target copies every ``target_update_interval`` of **its** updates, or Polyak.
 
+With BCQ (``LearnerConfig.bcq_threshold``) the behaviour models are stacked the same way
+(``b_flat``, their own clip, row-wise Adam and step counts): each run's support at ``s'``
+enters ``td_loss`` as its ``allowed`` mask and filters its greedy actions, as in
+:meth:`Learner.update` and :meth:`Learner.greedy_actions`.
+
 Persistence goes through one :class:`Learner` per run (:meth:`StackedLearner.learner`), so
 ``checkpoint.pt`` and ``model.pt`` of a stacked run are those of a single run and
 ``Learner.load`` reads them; :func:`run_training_stacked` writes every run's files like
@@ -40,6 +45,7 @@ import torch
 from torch.func import functional_call, vmap
 
 from vdmadrl.io import damaged, read_json, save_torch, write_json
+from vdmadrl.marl import losses
 from vdmadrl.marl.buffer import ReplayBuffer, TransitionBatch, TransitionSet
 from vdmadrl.marl.config import (
     LearnerConfig,
@@ -48,7 +54,7 @@ from vdmadrl.marl.config import (
     TrainConfig,
     config_to_dict,
 )
-from vdmadrl.marl.learner import Learner, masked_q
+from vdmadrl.marl.learner import Learner, bcq_behaviour_loss, bcq_support, masked_q
 from vdmadrl.marl.online import (
     BatchedEnv,
     OnlineGenerators,
@@ -106,9 +112,6 @@ class StackedLearner:
         seeds = [int(s) for s in seeds]
         if not seeds:
             raise ValueError("seeds must name at least one run")
-        if getattr(config, "bcq_threshold", None) is not None:
-            raise ValueError("bcq_threshold: the stacked learner does not train a BCQ behaviour "
-                             "model; train BCQ runs one by one (run_training)")
         self.n_agents, self.n_actions, self.state_dim = n_agents, n_actions, state_dim
         self.config, self.seeds = config, seeds
         self._learners = [Learner(n_agents=n_agents, n_actions=n_actions, state_dim=state_dim,
@@ -142,6 +145,27 @@ class StackedLearner:
         self.n_updates = np.zeros(r, dtype=np.int64)
         self._fns: dict[bool, Callable[..., Any]] = {}
         self._greedy_fn = vmap(self._greedy_one)
+        # BCQ: the behaviour models stacked the same way (always Adam, as Learner's), their
+        # own step counts; None without BCQ
+        self._behaviour = t.behaviour
+        if self._behaviour is not None:
+            named = list(self._behaviour.named_parameters())
+            self._b_names = [n for n, _ in named]
+            self._b_shapes = [tuple(v.shape) for _, v in named]
+            self._b_offsets = np.concatenate(
+                [[0], np.cumsum([int(np.prod(s)) for s in self._b_shapes])]).astype(int)
+            with torch.no_grad():
+                self.b_flat = torch.stack([self._b_row(lr) for lr in self._learners])
+            self.b_flat_grad = torch.zeros_like(self.b_flat)
+            self._b_leaves = self._b_views(self.b_flat)
+            b_grads = self._b_views(self.b_flat_grad)
+            for n, v in self._b_leaves.items():
+                v.requires_grad_(True)
+                v.grad = b_grads[n]
+            self._b_state = {k: torch.zeros_like(self.b_flat) for k in ("exp_avg", "exp_avg_sq")}
+            self.b_steps = np.zeros(r, dtype=np.int64)
+            self._b_fns: dict[bool, Callable[..., Any]] = {}
+            self._support_fn = vmap(self._support_one)
 
     # ------------------------------------------------------------------ layout
     @property
@@ -158,16 +182,39 @@ class StackedLearner:
 
     def _views(self, flat: torch.Tensor, names: list[str]) -> dict[str, torch.Tensor]:
         """Name -> ``(R', *shape)`` view of each parameter in ``flat (R', P)``."""
-        r, o = flat.shape[0], self._offsets
-        return {n: flat[:, o[i]:o[i + 1]].view(r, *shp)
-                for i, (n, shp) in enumerate(zip(names, self._shapes, strict=True))}
+        return _split(flat, names, self._shapes, self._offsets)
+
+    def _b_row(self, learner: Learner) -> torch.Tensor:
+        assert learner.behaviour is not None
+        return torch.cat([v.detach().reshape(-1) for v in learner.behaviour.parameters()])
+
+    def _b_views(self, flat: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Name -> ``(R', *shape)`` view of each behaviour-model parameter in ``flat (R', Pb)``."""
+        return _split(flat, self._b_names, self._b_shapes, self._b_offsets)
 
     # ------------------------------------------------------------------ acting
-    def _greedy_one(self, params: dict[str, torch.Tensor], state: torch.Tensor,
-                    last_actions: torch.Tensor) -> torch.Tensor:
+    def _greedy_one(self, params: dict[str, torch.Tensor], b_params: dict[str, torch.Tensor],
+                    state: torch.Tensor, last_actions: torch.Tensor) -> torch.Tensor:
         q = functional_call(self._nets.agents, params, (state, last_actions), strict=False,
                             tie_weights=False)
-        return masked_q(q, self.avail_actions).argmax(dim=-1)
+        allowed = (self._support_one(b_params, state, last_actions)
+                   if self._behaviour is not None else None)
+        return masked_q(q, self.avail_actions, allowed).argmax(dim=-1)
+
+    def _behaviour_logits_one(self, b_params: dict[str, torch.Tensor], state: torch.Tensor,
+                              last_actions: torch.Tensor) -> torch.Tensor:
+        """One run's :meth:`Learner.behaviour_logits` ``(B, N, K)``."""
+        assert self._behaviour is not None
+        logits = functional_call(self._behaviour, b_params, (state, last_actions), strict=False,
+                                 tie_weights=False)
+        return masked_q(logits, self.avail_actions)
+
+    def _support_one(self, b_params: dict[str, torch.Tensor], state: torch.Tensor,
+                     last_actions: torch.Tensor) -> torch.Tensor:
+        """One run's :meth:`Learner.support` ``(B, N, K)`` bool."""
+        assert self.config.bcq_threshold is not None
+        return bcq_support(self._behaviour_logits_one(b_params, state, last_actions),
+                           self.avail_actions, self.config.bcq_threshold)
 
     @torch.no_grad()
     def greedy_actions(self, state: torch.Tensor, last_actions: torch.Tensor,
@@ -185,7 +232,8 @@ class StackedLearner:
             return self.greedy_actions(s_all, la_all)[rows]
         agents = {n[len("agents."):]: v for n, v in self._views(self.flat, self._online).items()
                   if n.startswith("agents.")}
-        return self._greedy_fn(agents, state, last_actions)
+        b_params = self._b_views(self.b_flat) if self._behaviour is not None else {}
+        return self._greedy_fn(agents, b_params, state, last_actions)
 
     # ------------------------------------------------------------------ training
     def _loss_fn(self, has_mask: bool) -> Callable[..., Any]:
@@ -195,8 +243,9 @@ class StackedLearner:
 
             def one_run(params: dict[str, torch.Tensor], *tensors: torch.Tensor) -> Any:
                 batch = TransitionBatch(*tensors[:7], mask=tensors[7] if has_mask else None)
-                return functional_call(self._nets, params, (batch,), kwargs, strict=False,
-                                       tie_weights=False)
+                allowed = tensors[-1] if self._behaviour is not None else None
+                return functional_call(self._nets, params, (batch,), {**kwargs, "allowed": allowed},
+                                       strict=False, tie_weights=False)
 
             self._fns[has_mask] = vmap(one_run)
         return self._fns[has_mask]
@@ -228,7 +277,12 @@ class StackedLearner:
         self._learners[0]._check_batch(TransitionBatch(
             *(t.reshape(-1, *t.shape[2:]) for t in tensors[:7])))
         params = {**self._leaves, **self._views(self.target_flat, self._target)}
-        loss, metrics = self._loss_fn(has_mask)(params, *tensors)
+        allowed = None
+        if self._behaviour is not None:  # BCQ's support at s' (before the behaviour step)
+            with torch.no_grad():
+                allowed = self._support_fn(self._b_views(self.b_flat), tensors[4], tensors[1])
+        loss, metrics = self._loss_fn(has_mask)(
+            params, *tensors, *(() if allowed is None else (allowed,)))
         self.flat_grad.zero_()
         total = loss.sum() if len(runs) == self.n_runs else (loss * self._on(runs)).sum()
         with warnings.catch_warnings():  # the grads are strided views of flat_grad, by design
@@ -238,11 +292,40 @@ class StackedLearner:
         cols = {"loss": loss.detach(), **{k: metrics.pop(k) for k in
                                           ("td_loss", "q_tot_mean", "target_mean", "td_abs_mean")},
                 "grad_norm": grad_norm, **metrics}
+        if allowed is not None:
+            cols.update(self._update_behaviour(runs, tensors, has_mask, allowed))
         values = {k: v.tolist() for k, v in cols.items()}
         out: list[dict[str, float] | None] = [None] * self.n_runs
         for i in runs:
             out[i] = {k: float(v[i]) for k, v in values.items()}
         return out
+
+    def _update_behaviour(self, runs: list[int], tensors: list[torch.Tensor], has_mask: bool,
+                          allowed: torch.Tensor) -> dict[str, torch.Tensor]:
+        """:meth:`Learner._update_behaviour` of the runs ``runs``: one cross-entropy step of
+        each run's behaviour model, clipped by its own norm, row-wise Adam. Returns every
+        run's ``bcq_loss`` and ``bcq_support`` ``(R,)``."""
+        if has_mask not in self._b_fns:
+            def one_run(b_params: dict[str, torch.Tensor], s: torch.Tensor, la: torch.Tensor,
+                        a: torch.Tensor, allowed: torch.Tensor, *mask: torch.Tensor) -> Any:
+                m = mask[0] if has_mask else None
+                frac = allowed.sum(dim=(1, 2)).to(s.dtype) / self.avail_actions.sum()
+                return (bcq_behaviour_loss(self._behaviour_logits_one(b_params, s, la), a, m),
+                        losses.masked_mean(frac, m).detach())
+
+            self._b_fns[has_mask] = vmap(one_run)
+        mask = tensors[7:8] if has_mask else []
+        bc_loss, support = self._b_fns[has_mask](self._b_leaves, tensors[0], tensors[2],
+                                                 tensors[1], allowed, *mask)
+        self.b_flat_grad.zero_()
+        total = bc_loss.sum() if len(runs) == self.n_runs else (bc_loss * self._on(runs)).sum()
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="grad and param do not obey")
+            total.backward()
+        with torch.no_grad():
+            g, _ = _clip_rows(self.b_flat_grad, self._b_offsets, self.config.grad_clip_norm)
+            self._step_rows(runs, self.b_steps, self.b_flat, g, self._b_state, "adam")
+        return {"bcq_loss": bc_loss.detach(), "bcq_support": support}
 
     def _on(self, runs: list[int]) -> torch.Tensor:
         on = torch.zeros(self.n_runs)
@@ -255,27 +338,8 @@ class StackedLearner:
         update of the runs ``runs``. ``grad (R, P)``; returns every run's norm before
         clipping ``(R,)``."""
         cfg = self.config
-        # clip_grad_norm_'s arithmetic per run: the norm of the per-parameter norms
-        o = self._offsets
-        per_param = torch.stack([torch.linalg.vector_norm(grad[:, o[i]:o[i + 1]], dim=1)
-                                 for i in range(len(self._online))], dim=1)
-        norm = torch.linalg.vector_norm(per_param, dim=1)
-        coef = (cfg.grad_clip_norm / (norm + 1e-6)).clamp(max=1.0)
-        g = grad * coef.unsqueeze(1)
-        self.opt_steps[runs] += 1
-        groups: dict[int, list[int]] = {}
-        for i in runs:  # runs at the same step count share torch's scalar arithmetic
-            groups.setdefault(int(self.opt_steps[i]), []).append(i)
-        for step, rows in groups.items():
-            if len(rows) == self.n_runs:
-                self._optimizer_rows(step, self.flat, g, self._state)
-                continue
-            idx = torch.tensor(rows)
-            p, st = self.flat[idx], {k: v[idx] for k, v in self._state.items()}
-            self._optimizer_rows(step, p, g[idx], st)
-            self.flat.index_copy_(0, idx, p)
-            for k, v in st.items():
-                self._state[k].index_copy_(0, idx, v)
+        g, norm = _clip_rows(grad, self._offsets, cfg.grad_clip_norm)
+        self._step_rows(runs, self.opt_steps, self.flat, g, self._state, cfg.optimizer)
         self.n_updates[runs] += 1
         if cfg.target_tau is not None:
             tau = cfg.target_tau
@@ -289,11 +353,30 @@ class StackedLearner:
                 self.target_flat.index_copy_(0, d, self.flat[d])
         return norm
 
+    def _step_rows(self, runs: list[int], steps: np.ndarray, flat: torch.Tensor, g: torch.Tensor,
+                   state: dict[str, torch.Tensor], optimizer: str) -> None:
+        """The optimiser step of the rows ``runs`` of ``flat (R, P)`` with the clipped
+        gradient ``g (R, P)``; ``steps (R,)`` and ``state`` advance in place."""
+        steps[runs] += 1
+        groups: dict[int, list[int]] = {}
+        for i in runs:  # runs at the same step count share torch's scalar arithmetic
+            groups.setdefault(int(steps[i]), []).append(i)
+        for step, rows in groups.items():
+            if len(rows) == self.n_runs:
+                self._optimizer_rows(step, flat, g, state, optimizer)
+                continue
+            idx = torch.tensor(rows)
+            p, st = flat[idx], {k: v[idx] for k, v in state.items()}
+            self._optimizer_rows(step, p, g[idx], st, optimizer)
+            flat.index_copy_(0, idx, p)
+            for k, v in st.items():
+                state[k].index_copy_(0, idx, v)
+
     def _optimizer_rows(self, step: int, p: torch.Tensor, g: torch.Tensor,
-                        st: dict[str, torch.Tensor]) -> None:
+                        st: dict[str, torch.Tensor], optimizer: str) -> None:
         """torch's Adam / RMSprop (foreach, defaults otherwise) on rows at step ``step``."""
         cfg = self.config
-        if cfg.optimizer == "adam":
+        if optimizer == "adam":
             b1, b2 = _BETAS
             st["exp_avg"].lerp_(g, 1 - b1)
             st["exp_avg_sq"].mul_(b2).addcmul_(g, g, value=1 - b2)
@@ -325,6 +408,20 @@ class StackedLearner:
                 state[j] = {"step": torch.tensor(float(step)),
                             **{k: m[n][0].clone() for k, m in moments.items()}}
         lr.optimizer.load_state_dict({"state": state, "param_groups": opt["param_groups"]})
+        if lr.behaviour is not None:
+            assert lr.behaviour_optimizer is not None
+            views = self._b_views(self.b_flat[run:run + 1].detach())
+            for n, v in lr.behaviour.named_parameters():
+                v.copy_(views[n][0])
+            b_step, b_state = int(self.b_steps[run]), {}
+            if b_step > 0:
+                moments = {k: self._b_views(v[run:run + 1]) for k, v in self._b_state.items()}
+                for j, n in enumerate(self._b_names):
+                    b_state[j] = {"step": torch.tensor(float(b_step)),
+                                  **{k: m[n][0].clone() for k, m in moments.items()}}
+            lr.behaviour_optimizer.load_state_dict(
+                {"state": b_state,
+                 "param_groups": lr.behaviour_optimizer.state_dict()["param_groups"]})
         lr.n_updates = int(self.n_updates[run])
         return lr
 
@@ -349,7 +446,38 @@ class StackedLearner:
             for k in self._opt_keys():
                 self._state[k][run] = 0.0
             self.opt_steps[run] = 0
+        if lr.behaviour is not None:
+            assert lr.behaviour_optimizer is not None
+            self.b_flat[run] = self._b_row(lr)
+            b_opt = lr.behaviour_optimizer.state_dict()["state"]
+            for k in self._b_state:
+                self._b_state[k][run] = (torch.cat([b_opt[j][k].reshape(-1)
+                                                    for j in range(len(self._b_names))])
+                                         if b_opt else 0.0)
+            self.b_steps[run] = int(b_opt[0]["step"]) if b_opt else 0
         self.n_updates[run] = lr.n_updates
+
+
+def _split(flat: torch.Tensor, names: list[str], shapes: list[tuple[int, ...]],
+           offsets: np.ndarray) -> dict[str, torch.Tensor]:
+    """Name -> ``(R', *shape)`` view of each parameter laid out by ``offsets`` in
+    ``flat (R', P)``."""
+    r, o = flat.shape[0], offsets
+    return {n: flat[:, o[i]:o[i + 1]].view(r, *shp)
+            for i, (n, shp) in enumerate(zip(names, shapes, strict=True))}
+
+
+def _clip_rows(grad: torch.Tensor, offsets: np.ndarray, max_norm: float
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``clip_grad_norm_``'s arithmetic per row of ``grad (R, P)`` (parameters laid out by
+    ``offsets``): the norm of the per-parameter norms. Returns the clipped gradient and each
+    row's norm before clipping ``(R,)``."""
+    o = offsets
+    per_param = torch.stack([torch.linalg.vector_norm(grad[:, o[i]:o[i + 1]], dim=1)
+                             for i in range(len(o) - 1)], dim=1)
+    norm = torch.linalg.vector_norm(per_param, dim=1)
+    coef = (max_norm / (norm + 1e-6)).clamp(max=1.0)
+    return grad * coef.unsqueeze(1), norm
 
 
 # ---------------------------------------------------------------------- offline
@@ -717,6 +845,9 @@ def run_training_stacked(configs: Sequence[TrainConfig], out_dirs: Sequence[str 
     """
     configs = list(configs)
     _check_group(configs)
+    if configs[0].value_check_every > 0:
+        raise ValueError("value_check_every: run_training_stacked does not run the value check; "
+                         "train those runs one by one (run_training)")
     if len(out_dirs) != len(configs) or len({Path(o).resolve() for o in out_dirs}) != len(configs):
         raise ValueError("out_dirs must give one distinct folder per config")
     cfg0 = configs[0]

@@ -15,7 +15,8 @@ each enter at one step of the composition below:
    change penalty, extra agent inputs).
 
 :func:`training_env` and :func:`training_transitions` compose them for the online and the
-offline mode.
+offline mode; :func:`value_check_env` is the env the value check rolls the greedy policy out
+in (:mod:`vdmadrl.marl.value_check`).
 """
 
 from __future__ import annotations
@@ -24,11 +25,12 @@ from typing import Any
 
 import pandas as pd
 
+from vdmadrl.sim.inputs import AgentInputs, InputsEnv, with_logged_inputs
 from vdmadrl.sim.reward import RewardFn, get_reward
 from vdmadrl.sim.spaces import ActionLevels, Transitions, transitions_from_dataset
 
 __all__ = ["run_levels", "train_dynamics", "train_reward", "training_env",
-           "training_transitions", "wrap_env"]
+           "training_transitions", "value_check_env", "wrap_env"]
 
 
 def run_levels(sim: Any, train: pd.DataFrame, config: Any) -> ActionLevels:
@@ -36,17 +38,36 @@ def run_levels(sim: Any, train: pd.DataFrame, config: Any) -> ActionLevels:
     env = config.env
     if env.n_levels is None and not env.levels_per_kg:
         return sim.levels
-    raise NotImplementedError("n_levels / levels_per_kg are not implemented yet")
+    from vdmadrl.sim.levels import fit_run_levels
+
+    return fit_run_levels(sim.levels, train, n_levels=env.n_levels, per_kg=env.levels_per_kg)
 
 
 def train_dynamics(sim: Any, train: pd.DataFrame, config: Any, *, seed: int) -> Any:
-    """The dynamics of the online training env (a :class:`~vdmadrl.sim.dynamics.Dynamics`)."""
+    """The dynamics of the online training env (a :class:`~vdmadrl.sim.dynamics.Dynamics`).
+
+    ``config.env.source``: ``"model"`` the simulator's model; ``"physiology"`` fresh virtual
+    patients of the physiology engine on the training cases' covariates at every reset
+    (:class:`~vdmadrl.sim.randomized.RandomizedPatientDynamics`, seeded by ``seed``, the run
+    seed); ``"mixed"`` one or the other per reset
+    (:class:`~vdmadrl.sim.randomized.MixedDynamics`, ``physiology_fraction``).
+    """
     env = config.env
-    if env.source != "model":
-        raise NotImplementedError(f"source={env.source!r} is not implemented yet")
-    if env.ensemble > 1 or env.residual_noise:
-        raise NotImplementedError("ensemble / residual_noise are not implemented yet")
-    return sim.dynamics()
+    if env.ensemble > 1 or env.residual_noise:  # the learned model's part
+        from vdmadrl.sim.uncertainty import ensemble_dynamics
+
+        model = ensemble_dynamics(sim, n_members=env.ensemble, residual_noise=env.residual_noise)
+    else:
+        model = sim.dynamics()
+    if env.source == "model":
+        return model
+    from vdmadrl.sim.randomized import MixedDynamics, RandomizedPatientDynamics
+
+    physiology = RandomizedPatientDynamics.from_dataset(train, seed=seed)
+    if env.source == "physiology":
+        return physiology
+    return MixedDynamics(model, physiology, physiology_fraction=env.physiology_fraction,
+                         seed=seed)
 
 
 def train_reward(config: Any) -> RewardFn:
@@ -59,11 +80,18 @@ def wrap_env(env: Any, config: Any) -> Any:
     """The wrappers the config asks for, over a batched env."""
     e = config.env
     if e.mopo_lambda > 0 or e.morel_threshold is not None:
-        raise NotImplementedError("mopo_lambda / morel_threshold are not implemented yet")
-    if e.action_change_penalty > 0:
-        raise NotImplementedError("action_change_penalty is not implemented yet")
-    if config.inputs.features or config.inputs.stack > 1:
-        raise NotImplementedError("agent inputs are not implemented yet")
+        from vdmadrl.sim.uncertainty import UncertaintyPenaltyEnv
+
+        env = UncertaintyPenaltyEnv(env, mopo_lambda=e.mopo_lambda,
+                                    morel_threshold=e.morel_threshold,
+                                    morel_penalty=e.morel_penalty)
+    if e.action_change_penalty > 0:  # it reads the env's own last levels
+        from vdmadrl.sim.shaping import ActionChangePenaltyEnv
+
+        env = ActionChangePenaltyEnv(env, e.action_change_penalty)
+    inputs = AgentInputs.from_config(config.inputs)
+    if not inputs.is_identity:  # the agents' extra inputs (sim/inputs.py), outermost
+        env = InputsEnv(env, inputs)
     return env
 
 
@@ -81,11 +109,31 @@ def training_env(sim: Any, train: pd.DataFrame, config: Any, *, batch_size: int,
 
 def training_transitions(sim: Any, train: pd.DataFrame, config: Any) -> Transitions:
     """The offline transitions of a run: the recorded cases with the run's levels, reward and
-    agent inputs."""
-    if config.env.action_change_penalty > 0:
-        raise NotImplementedError("action_change_penalty is not implemented yet")
-    if config.inputs.features or config.inputs.stack > 1:
-        raise NotImplementedError("agent inputs are not implemented yet")
-    return transitions_from_dataset(train, sim.encoder, run_levels(sim, train, config),
-                                    train_reward(config))
+    agent inputs. ``config.env.source`` does not apply: the offline data are the record."""
+    from vdmadrl.sim.shaping import penalize_transitions
+
+    tr = transitions_from_dataset(train, sim.encoder, run_levels(sim, train, config),
+                                  train_reward(config))
+    tr = penalize_transitions(tr, config.env.action_change_penalty)  # from tr.last_actions
+    return with_logged_inputs(tr, train, sim.encoder, AgentInputs.from_config(config.inputs))
+
+
+def value_check_env(sim: Any, train: pd.DataFrame, config: Any, *, batch_size: int,
+                    seed: int) -> Any:
+    """The env the value check of :func:`vdmadrl.marl.train.run_training` rolls the greedy
+    policy out in: online, a second instance of the run's training env; offline, the
+    simulator's learned model over the cases of ``train`` with the run's levels, reward and
+    wrappers (what the offline transitions stand for; MOPO/MOReL are online options)."""
+    import dataclasses
+
+    from vdmadrl.sim.env import BatchedAnesthesiaEnv, CaseTable
+
+    if config.mode == "online":
+        return training_env(sim, train, config, batch_size=batch_size, seed=seed)
+    env = BatchedAnesthesiaEnv(sim.dynamics(), CaseTable.from_dataset(train), sim.encoder,
+                               run_levels(sim, train, config), batch_size=batch_size,
+                               reward_fn=train_reward(config))
+    plain_env = dataclasses.replace(config.env, ensemble=1, mopo_lambda=0.0,
+                                    morel_threshold=None, residual_noise=False, source="model")
+    return wrap_env(env, dataclasses.replace(config, env=plain_env))
 
