@@ -87,3 +87,4 @@ def test_report_reads_the_targets():
     rep = ablation_report(_frame(), title="t", versions={})
     assert "meets 6 of 6 targets" in rep.reading
     assert [t.name for t in rep.tables] == ["targets", "ablation_general"]
+    assert [f.name for f in rep.figures] == ["ablation_forest_general"]

@@ -31,13 +31,14 @@ import pandas as pd
 
 from vdmadrl.eval.metrics import CASE_KEYS
 from vdmadrl.eval.paired import PAIRED_SEED, paired_comparisons
-from vdmadrl.eval.report import Report, Table
+from vdmadrl.eval.report import FigureItem, Report, Table
 from vdmadrl.eval.stats import cr_per_step
 from vdmadrl.eval.tables import present_envs
 
 __all__ = [
     "SUMMARY_COLUMNS",
     "TARGETS",
+    "ablation_figures",
     "ablation_report",
     "ablation_summary",
     "ablation_tables",
@@ -249,6 +250,41 @@ def target_rows(summary: pd.DataFrame) -> pd.DataFrame:
                                        "threshold", "met"])
 
 
+def ablation_figures(summary: pd.DataFrame) -> list[FigureItem]:
+    """Per department, a forest plot of every method's paired difference of CR per step to
+    the PID and to the clinician on the true patient (:func:`vdmadrl.eval.figures.forest_plot`)."""
+    from vdmadrl.eval.figures import forest_plot
+    from vdmadrl.eval.paired import MIN_CASES_TO_MARK
+
+    items = []
+    for dep, s in summary.groupby("department", sort=True):
+        env = s["env"].iloc[0]
+        rows = []
+        for r in s.itertuples():
+            for ref, col in (("pid", "d_pid"), ("clinician", "d_clinician")):
+                m, lo, hi = getattr(r, col), getattr(r, f"{col}_lo"), getattr(r, f"{col}_hi")
+                if not np.isfinite(m):
+                    continue
+                sign = 1 if lo > 0 else (-1 if hi < 0 else 0)
+                rows.append({"env": env, "policy": r.method, "policy_env": env, "reference": ref,
+                             "metric": "cr_per_step", "mean_diff": m, "lo": lo, "hi": hi,
+                             "mark": sign if r.n_cases >= MIN_CASES_TO_MARK else 0})
+        if not rows:
+            continue
+        labels = {m: m for m in s["method"]}
+        fig = forest_plot(pd.DataFrame(rows), labels, metric="cr_per_step",
+                          metric_label="CR per step", references=["pid", "clinician"],
+                          reference_names={"pid": "PID", "clinician": "clinician"},
+                          agents=[m for m in s["method"] if m not in REFERENCES],
+                          title=f"{dep}: paired difference to the PID and the clinician, "
+                                f"{_env_name(env)}")
+        items.append(FigureItem(f"ablation_forest_{dep}", f"Ablation, {dep}: paired differences",
+                                fig, caption="Each method's mean per-case difference of CR per "
+                                "step to the reference, with its 95 % paired bootstrap CI "
+                                "(filled: the CI excludes 0)."))
+    return items
+
+
 def _reading(summary: pd.DataFrame, targets: pd.DataFrame) -> str:
     parts = []
     for dep, t in targets.groupby("department", sort=True):
@@ -276,7 +312,7 @@ def ablation_report(case_metrics: pd.DataFrame, *, title: str, intro: str = "",
                     versions: Mapping[str, str] | None = None,
                     extra_tables: Sequence[Table] = ()) -> Report:
     """The ablation report: the reading (targets met and missed), the targets table, one
-    ablation table per department, and ``extra_tables``."""
+    ablation table and one forest plot per department, and ``extra_tables``."""
     from vdmadrl.eval.report import package_versions
 
     summary = ablation_summary(case_metrics)
@@ -289,6 +325,7 @@ def ablation_report(case_metrics: pd.DataFrame, *, title: str, intro: str = "",
                             "on the true patient, against each target of the robust-agent "
                             "study."),
               *ablation_tables(summary, budgets), *extra_tables]
-    return Report(title, _reading(summary, targets), tables, [], config=dict(config or {}),
+    return Report(title, _reading(summary, targets), tables, ablation_figures(summary),
+                  config=dict(config or {}),
                   versions=package_versions() if versions is None else dict(versions),
                   timings_s=dict(timings or {}), intro=intro)
