@@ -12,6 +12,7 @@ from vdmadrl.eval.ablation import (
     ablation_summary,
     dedupe_references,
     target_rows,
+    variant_effects,
 )
 
 N = 12  # cases; 101 rows (100 rewarded steps) each, so CR per step = CR / 100
@@ -86,5 +87,25 @@ def test_references_repeated_by_each_variant_are_counted_once():
 def test_report_reads_the_targets():
     rep = ablation_report(_frame(), title="t", versions={})
     assert "meets 6 of 6 targets" in rep.reading
-    assert [t.name for t in rep.tables] == ["targets", "ablation_general"]
+    assert [t.name for t in rep.tables] == ["targets", "ablation_general"]  # no paper variant
     assert [f.name for f in rep.figures] == ["ablation_forest_general"]
+
+
+def test_variant_effects_are_paired_by_mixer_mode_seed_and_case():
+    """Variant "opt" scores 0.90/0.92 (seeds 0/1); a "paper" variant of the same mixer and
+    mode 0.85/0.86 on the true patient: the change is +0.05 and +0.06 per seed, +0.055 on
+    average, and every resample lies between the two (CI within [0.05, 0.06])."""
+    f = _frame()
+    paper = f[f["mixer"] != ""].copy()
+    paper["policy"] = paper["policy"].str.replace("opt:", "paper:")
+    paper["method"] = paper["method"].str.replace("opt:", "paper:")
+    paper.loc[paper["env"] == "true", "cr"] = np.where(
+        paper.loc[paper["env"] == "true", "seed"] == 0, 85.0, 86.0)
+    e = variant_effects(pd.concat([f, paper], ignore_index=True), n_resamples=300)
+    assert set(e["variant"]) == {"opt"} and set(e["mixer"]) == {"vdn", "all"}
+    pooled = e[e["mixer"] == "all"].iloc[0]
+    assert pooled["mean_diff"] == pytest.approx(0.055)
+    assert 0.05 - 1e-9 <= pooled["lo"] <= pooled["hi"] <= 0.06 + 1e-9
+    assert (pooled["n_cases"], pooled["n_seeds"]) == (N, 2)
+    rep = ablation_report(pd.concat([f, paper], ignore_index=True), title="t", versions={})
+    assert [t.name for t in rep.tables] == ["targets", "effects_general", "ablation_general"]

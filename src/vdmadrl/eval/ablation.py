@@ -43,7 +43,9 @@ __all__ = [
     "ablation_summary",
     "ablation_tables",
     "dedupe_references",
+    "effects_table",
     "target_rows",
+    "variant_effects",
 ]
 
 REFERENCES: tuple[str, ...] = ("pid", "pid_levels", "clinician")
@@ -250,6 +252,86 @@ def target_rows(summary: pd.DataFrame) -> pd.DataFrame:
                                        "threshold", "met"])
 
 
+EFFECT_COLUMNS: tuple[str, ...] = ("department", "env", "variant", "mixer", "mode", "mean_diff",
+                                   "lo", "hi", "n_cases", "n_seeds")
+"""Columns of :func:`variant_effects` (``mean_diff`` in CR per step)."""
+
+
+def variant_effects(case_metrics: pd.DataFrame, *, baseline: str = "paper",
+                    env: str | None = None, seed: int = PAIRED_SEED,
+                    n_resamples: int = 10_000) -> pd.DataFrame:
+    """What each variant changes against the ``baseline`` variant, paired by mixer, mode,
+    seed and case (the variants share their seeds and patients): CR per step of the
+    variant minus the baseline's, with a 95 % paired bootstrap CI
+    (:func:`vdmadrl.eval.stats.paired_bootstrap_ci`, seeds crossed with cases).
+
+    One row per department x variant x mixer x mode, and a pooled row per department x
+    variant (``mixer = mode = "all"``: every mixer x mode x seed of the variant as a row of
+    the crossed design). Variants without a method of the baseline (the d3rlpy references)
+    have no rows.
+    """
+    from vdmadrl.eval.stats import paired_bootstrap_ci
+
+    cm = dedupe_references(case_metrics)
+    cm = cm[cm["mixer"] != ""].copy()
+    envs = present_envs(cm)
+    env = envs[-1] if env is None else env
+    cm = cm[cm["env"] == env]
+    cm["cr_per_step"] = cr_per_step(cm)
+    cm["variant"] = [_variant(m) for m in cm["method"]]
+    rows = []
+    for dep, d in cm.groupby("department", sort=True):
+        table = d.pivot_table(index=["variant", "mixer", "mode", "seed"], columns="caseid",
+                              values="cr_per_step")
+        if baseline not in table.index.get_level_values("variant"):
+            continue
+        base = table.xs(baseline, level="variant")
+        for variant in dict.fromkeys(d["variant"]):
+            if variant == baseline:
+                continue
+            mine = table.xs(variant, level="variant")
+            common = mine.index.intersection(base.index)
+            if common.empty:
+                continue
+            diff = mine.loc[common] - base.loc[common]
+            parts = [((mixer, mode), diff.xs((mixer, mode), level=("mixer", "mode")))
+                     for mixer, mode in dict.fromkeys((m, o) for m, o, _ in common)]
+            for (mixer, mode), cells in [*parts, (("all", "all"), diff)]:
+                ci = paired_bootstrap_ci(cells.to_numpy(np.float64), n_resamples=n_resamples,
+                                         rng=np.random.default_rng([seed, len(rows)]))
+                rows.append({"department": dep, "env": env, "variant": variant,
+                             "mixer": mixer, "mode": mode, "mean_diff": ci.mean, "lo": ci.lo,
+                             "hi": ci.hi, "n_cases": ci.n_cases, "n_seeds": ci.n_seeds})
+    return pd.DataFrame(rows, columns=list(EFFECT_COLUMNS))
+
+
+def effects_table(effects: pd.DataFrame) -> list[Table]:
+    """One table per department: per variant, the pooled change of CR per step against the
+    paper's variant and how many of its mixer x mode methods it improves or worsens (CI
+    above / below 0)."""
+    tables = []
+    for dep, e in effects.groupby("department", sort=True):
+        pooled = e[e["mixer"] == "all"].set_index("variant")
+        each = e[e["mixer"] != "all"]
+        up = each.groupby("variant")["lo"].apply(lambda x: int((x > 0).sum()))
+        down = each.groupby("variant")["hi"].apply(lambda x: int((x < 0).sum()))
+        n = each.groupby("variant").size()
+        data = pd.DataFrame({
+            "Change of CR/step vs paper [95% CI]": [
+                _ci(r.mean_diff, r.lo, r.hi) for r in pooled.itertuples()],
+            "Methods better / worse / all": [
+                f"{up.get(v, 0)} / {down.get(v, 0)} / {n.get(v, 0)}" for v in pooled.index],
+        }, index=pooled.index.rename("Variant"))
+        tables.append(Table(
+            f"effects_{dep}", f"What each option changes, {dep} ({_env_name(e['env'].iloc[0])})",
+            data, numeric=e.reset_index(drop=True),
+            caption="CR per step of each variant minus the paper's variant, paired by mixer, "
+                    "mode, seed and case; pooled over the variant's mixers and modes (their "
+                    "seeds as rows of the crossed bootstrap), 95 % CI. Methods better / worse: "
+                    "the variant's mixer x mode methods whose own paired CI is above / below 0."))
+    return tables
+
+
 def ablation_figures(summary: pd.DataFrame) -> list[FigureItem]:
     """Per department, a forest plot of every method's paired difference of CR per step to
     the PID and to the clinician on the true patient (:func:`vdmadrl.eval.figures.forest_plot`)."""
@@ -311,12 +393,15 @@ def ablation_report(case_metrics: pd.DataFrame, *, title: str, intro: str = "",
                     timings: Mapping[str, float] | None = None,
                     versions: Mapping[str, str] | None = None,
                     extra_tables: Sequence[Table] = ()) -> Report:
-    """The ablation report: the reading (targets met and missed), the targets table, one
-    ablation table and one forest plot per department, and ``extra_tables``."""
+    """The ablation report: the reading (targets met and missed), the targets table, per
+    department what each option changes against the paper's variant
+    (:func:`variant_effects`), one ablation table and one forest plot, and
+    ``extra_tables``."""
     from vdmadrl.eval.report import package_versions
 
     summary = ablation_summary(case_metrics)
     targets = target_rows(summary)
+    effects = variant_effects(case_metrics)
     t_data = targets.assign(met=np.where(targets["met"], "yes", "no")).set_index("department")
     tables = [Table("targets", "Targets of the best configuration (true patient)",
                     t_data[["method", "wording", "value", "threshold", "met"]],
@@ -324,7 +409,7 @@ def ablation_report(case_metrics: pd.DataFrame, *, title: str, intro: str = "",
                     caption="Per department, the trained method with the highest CR per step "
                             "on the true patient, against each target of the robust-agent "
                             "study."),
-              *ablation_tables(summary, budgets), *extra_tables]
+              *effects_table(effects), *ablation_tables(summary, budgets), *extra_tables]
     return Report(title, _reading(summary, targets), tables, ablation_figures(summary),
                   config=dict(config or {}),
                   versions=package_versions() if versions is None else dict(versions),
