@@ -430,13 +430,10 @@ def _write_ablation_report(out: Path, config, runner: StageRunner,
     import pandas as pd
 
     from vdmadrl.eval.ablation import ablation_report
-    from vdmadrl.eval.evaluation import reproduce_intro
+    from vdmadrl.eval.evaluation import load_case_metrics, reproduce_intro
     from vdmadrl.eval.report import write_report
 
-    cm = pd.concat([pd.read_csv(p["case_metrics"], keep_default_na=False, na_values=[""])
-                    for p in evals.values()], ignore_index=True)
-    for col in ("mixer", "mode"):
-        cm[col] = cm[col].fillna("").astype(str)
+    cm = load_case_metrics(evals.values())
     budgets: dict[tuple[str, str], dict[str, float]] = {}
     for dept, by_variant in train.items():
         for variant, stages in by_variant.items():

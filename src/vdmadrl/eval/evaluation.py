@@ -45,6 +45,7 @@ __all__ = [
     "default_figures",
     "draft_reading",
     "evaluation_report",
+    "load_case_metrics",
     "load_evaluations",
     "load_ope",
     "ope_sections",
@@ -111,11 +112,18 @@ def load_evaluations(paths: Iterable[Mapping[str, str | Path]]) -> tuple[pd.Data
     """
     paths = list(paths)
     frame = pd.concat([pd.read_parquet(p["rollouts"]) for p in paths], ignore_index=True)
+    return frame, load_case_metrics(paths)
+
+
+def load_case_metrics(paths: Iterable[Mapping[str, str | Path]]) -> pd.DataFrame:
+    """The per-case metrics of one or more evaluation folders (``p["case_metrics"]``),
+    concatenated, without their rollouts; a baseline row's empty ``mixer``/``mode`` is read
+    back as ``""``."""
     cm = pd.concat([pd.read_csv(p["case_metrics"], keep_default_na=False, na_values=[""])
                     for p in paths], ignore_index=True)
     for col in ("mixer", "mode"):
         cm[col] = cm[col].fillna("").astype(str)
-    return frame, cm
+    return cm
 
 
 def load_ope(paths: Iterable[Mapping[str, str | Path]]) -> pd.DataFrame | None:
