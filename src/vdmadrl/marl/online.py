@@ -188,6 +188,19 @@ def rollout_round(env: BatchedEnv, learner: Learner | RecurrentLearner, case_ids
             for i in range(b) if active[i]]
 
 
+def check_online_inputs(env: Any, learner: Any, case_ids: np.ndarray) -> np.ndarray:
+    """``case_ids`` as a non-empty (C,) int64 array, once the env's and the learner's
+    ``n_agents``, ``n_actions`` and ``state_dim`` agree; ValueError otherwise."""
+    case_ids = np.asarray(case_ids, dtype=np.int64)
+    if case_ids.ndim != 1 or case_ids.size == 0:
+        raise ValueError(f"case_ids must be a non-empty 1-D array, got shape {case_ids.shape}")
+    for name in ("n_agents", "n_actions", "state_dim"):
+        if getattr(env, name) != getattr(learner, name):
+            raise ValueError(f"env.{name}={getattr(env, name)} but learner.{name}="
+                             f"{getattr(learner, name)}")
+    return case_ids
+
+
 def train_online(env: BatchedEnv, learner: Learner | RecurrentLearner, case_ids: np.ndarray,
                  config: OnlineConfig, *, generators: OnlineGenerators,
                  buffer: ReplayBuffer | SequenceBuffer | None = None,
@@ -212,13 +225,7 @@ def train_online(env: BatchedEnv, learner: Learner | RecurrentLearner, case_ids:
     Returns:
         The final counters.
     """
-    case_ids = np.asarray(case_ids, dtype=np.int64)
-    if case_ids.ndim != 1 or case_ids.size == 0:
-        raise ValueError(f"case_ids must be a non-empty 1-D array, got shape {case_ids.shape}")
-    for name in ("n_agents", "n_actions", "state_dim"):
-        if getattr(env, name) != getattr(learner, name):
-            raise ValueError(f"env.{name}={getattr(env, name)} but learner.{name}="
-                             f"{getattr(learner, name)}")
+    case_ids = check_online_inputs(env, learner, case_ids)
     if buffer is None:
         buffer = replay_buffer(learner.config, config.buffer_capacity, env.state_dim, env.n_agents)
     check_data(learner.config, buffer)

@@ -59,6 +59,7 @@ from vdmadrl.marl.online import (
     BatchedEnv,
     OnlineGenerators,
     OnlineState,
+    check_online_inputs,
     epsilon,
     epsilon_greedy,
 )
@@ -662,13 +663,7 @@ def train_online_stacked(env: BatchedEnv | Sequence[BatchedEnv], learner: Stacke
     """
     r = learner.n_runs
     envs = _Envs(env, r)
-    case_ids = np.asarray(case_ids, dtype=np.int64)
-    if case_ids.ndim != 1 or case_ids.size == 0:
-        raise ValueError(f"case_ids must be a non-empty 1-D array, got shape {case_ids.shape}")
-    for name in ("n_agents", "n_actions", "state_dim"):
-        if getattr(envs, name) != getattr(learner, name):
-            raise ValueError(f"env.{name}={getattr(envs, name)} but learner.{name}="
-                             f"{getattr(learner, name)}")
+    case_ids = check_online_inputs(envs, learner, case_ids)
     if len(generators) != r:
         raise ValueError(f"need one OnlineGenerators per run ({r})")
     bufs = list(buffers) if buffers is not None else [
