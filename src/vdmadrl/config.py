@@ -235,6 +235,12 @@ ROBUST_VARIANTS: dict[str, dict[str, Any]] = {
     "levels7": {"set": ["env.n_levels=7"]},
     "per_kg": {"set": ["env.levels_per_kg=true"]},
     "long": {"set": _LONG},
+    # the value horizon at the quick budget: more target copies, or a shorter horizon
+    "target20": {"set": ["learner.target_update_interval=20"]},
+    "gamma95": {"set": ["learner.gamma=0.95"]},
+    # a posteriori (docs/robust, first 16 variants): the two options that helped online
+    "inputs_dr": {"set": [f"inputs.features={_ERROR_INPUTS}", "env.source=physiology"],
+                  "modes": ["online"]},
     "best_online": {"set": [f"inputs.features={_ERROR_INPUTS}", "env.source=physiology",
                             "env.reward_sigma=10.0"], "modes": ["online"]},
     "best_offline": {"set": [f"inputs.features={_ERROR_INPUTS}", "learner.cql_alpha=1.0",
