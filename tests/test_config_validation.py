@@ -91,3 +91,19 @@ def test_the_robust_preset_resolves():
     names = [v[0] for v in c.variant_grid()]
     assert names[0] == "paper" and "d3rlpy_cql" in names and c.eval_cases >= 100
     assert len(c.seeds) >= 3 and {"vdn", "qmix"} <= set(c.mixers)
+
+
+def test_synth_cases_per_department():
+    """One count for every department, or one per department (the paper preset sizes General
+    and Thoracic apart); a department without a count, or a count below 1, is an error."""
+    from vdmadrl.config import resolve
+
+    c = resolve("smoke", settings=['synth_cases={"general": 7, "thoracic": 5}'])
+    assert (c.cases_of("general"), c.cases_of("thoracic")) == (7, 5)
+    assert resolve("smoke", settings=["synth_cases=9"]).cases_of("thoracic") == 9
+    with pytest.raises(ValueError, match=r"no count for the departments \['thoracic'\]"):
+        resolve("smoke", settings=['synth_cases={"general": 7}'])
+    with pytest.raises(ValueError, match="synth_cases must be >= 1"):
+        resolve("smoke", settings=['synth_cases={"general": 7, "thoracic": 0}'])
+    assert resolve("smoke", settings=['departments=["general"]',
+                                      'synth_cases={"general": 7}']).cases_of("general") == 7

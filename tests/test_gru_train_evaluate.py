@@ -11,25 +11,6 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from vdmadrl.data.dataset import save_dataset
-from vdmadrl.sim.toy import toy_dataset
-
-
-@pytest.fixture(scope="module")
-def data_and_sim(tmp_path_factory):
-    from vdmadrl.sim.features import make_pairs
-    from vdmadrl.sim.forest import RandomForestPatientModel
-    from vdmadrl.sim.simulator import Simulator, save_simulator
-    from vdmadrl.sim.spaces import fit_action_levels, fit_state_encoder
-
-    root = tmp_path_factory.mktemp("gru_run")
-    df = toy_dataset(6, 30, seed=2)
-    pairs = make_pairs(df, split="train")
-    model = RandomForestPatientModel(n_estimators=3, random_state=0).fit(pairs.X, pairs.Y)
-    sim = Simulator(model, fit_state_encoder(df), fit_action_levels(df, 5),
-                    info={"concentrations": "model"})
-    return save_dataset(df, root / "ds.parquet"), save_simulator(sim, root / "sim"), df
-
 
 def _config(agent: str = "gru", *, features: tuple[str, ...] = (), **env):
     from vdmadrl.marl.config import (

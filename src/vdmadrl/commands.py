@@ -9,7 +9,7 @@ from pathlib import Path
 
 from vdmadrl.io import atomic_path, write_json
 
-__all__ = ["evaluate_runs", "train_run"]
+__all__ = ["evaluate_runs", "stackable", "train_run", "train_runs_stacked"]
 
 
 def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: str, mode: str,
@@ -43,52 +43,134 @@ def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: 
             evaluation labels it ``"<variant>:<mixer>/<mode>/seed<k>"``.
         progress: ``progress(done, total, info)``.
     """
-    import numpy as np
-    import torch
-
-    from vdmadrl.data.dataset import load_dataset
-    from vdmadrl.marl.config import TrainConfig
     from vdmadrl.marl.recurrent import offline_dataset
     from vdmadrl.marl.train import run_training
-    from vdmadrl.sim.levels import LEVELS_FILE, save_run_levels
-    from vdmadrl.sim.simulator import load_simulator
-    from vdmadrl.sim.training import (
-        run_levels,
-        training_env,
-        training_transitions,
-        value_check_env,
-    )
+    from vdmadrl.sim.training import training_env, training_transitions, value_check_env
 
-    torch.set_num_threads(1)
-    base = config or TrainConfig()
-    cfg = dataclasses.replace(base, mode=mode, seed=seed,
-                              learner=dataclasses.replace(base.learner, mixer=mixer))
-    train = load_dataset(data, split="train")
-    sim = load_simulator(sim_dir)
-    out = Path(out)
-    levels = run_levels(sim, train, cfg)
-    case_ids = np.unique(train["caseid"].to_numpy())
+    setup = _RunSetup.load(data, sim_dir, config, mixer=mixer, mode=mode, seeds=[seed])
+    cfg, train, sim = setup.configs[0], setup.train, setup.sim
     checks = {}
     if cfg.value_check_every > 0:  # its own env: the training env's state stays untouched
-        checks = {"value_case_ids": case_ids,
+        checks = {"value_case_ids": setup.case_ids,
                   "value_env": value_check_env(sim, train, cfg, seed=seed, batch_size=min(
-                      cfg.value_check_cases, case_ids.size))}
+                      cfg.value_check_cases, setup.case_ids.size))}
     if mode == "online":
         env = training_env(sim, train, cfg, batch_size=batch_cases, seed=seed)
-        result = run_training(cfg, out, env=env, case_ids=case_ids, resume=resume,
+        result = run_training(cfg, out, env=env, case_ids=setup.case_ids, resume=resume,
                               progress=progress, **checks)
     else:
         ts = offline_dataset(training_transitions(sim, train, cfg), cfg.learner)
-        result = run_training(cfg, out, transitions=ts, n_actions=levels.n_levels,
+        result = run_training(cfg, out, transitions=ts, n_actions=setup.levels.n_levels,
                               resume=resume, progress=progress, **checks)
-    if levels is not sim.levels:  # the evaluation doses this run's agents through them
-        save_run_levels(out, levels)
-    else:
-        (out / LEVELS_FILE).unlink(missing_ok=True)
-    inputs = {"data": str(data), "sim": str(sim_dir),
-              "replicate": int(seed if replicate is None else replicate), "variant": variant}
-    write_json(out / "inputs.json", inputs)
+    setup.finish(Path(out), data=data, sim_dir=sim_dir, seed=seed, replicate=replicate,
+                 variant=variant)
     return result
+
+
+def stackable(config) -> str | None:
+    """Why the runs of ``config`` (a :class:`~vdmadrl.marl.config.TrainConfig`) cannot be
+    trained stacked (:func:`train_runs_stacked`), or None where they can."""
+    if config.learner.agent != "mlp":
+        return f"learner.agent={config.learner.agent!r}: only feed-forward agents are stacked"
+    if config.value_check_every > 0:
+        return "value_check_every > 0: the stacked runs do not run the value check"
+    return None
+
+
+def train_runs_stacked(data: str | Path, sim_dir: str | Path, outs: Sequence[str | Path], *,
+                       mixer: str, mode: str, seeds: Sequence[int], config=None,
+                       batch_cases: int = 16, resume: bool = False,
+                       replicates: Sequence[int] | None = None, variant: str = "",
+                       progress: Callable[[int, int, dict], None] | None = None) -> list:
+    """:func:`train_run` for several seeds of one mixer and mode, trained as one stacked model
+    (:func:`vdmadrl.marl.vectorized.run_training_stacked`): ``outs[r]`` gets what
+    ``train_run(..., outs[r], seed=seeds[r], ...)`` writes, the same numbers to float rounding.
+
+    Online, a training env whose transitions do not depend on the run seed (the learned
+    model without ensemble or residual noise) is one env of ``len(seeds) x batch_cases``
+    slots that steps every run's cases together; any other source (physiology, mixed,
+    ensemble, residual noise) gets one env per run, seeded by the run's seed, as alone.
+
+    Raises:
+        ValueError: a config that cannot be stacked (:func:`stackable`); as many ``outs`` as
+            ``seeds`` (and ``replicates``) needed.
+    """
+    from vdmadrl.marl.recurrent import offline_dataset
+    from vdmadrl.marl.vectorized import run_training_stacked
+    from vdmadrl.sim.training import seed_free, training_env, training_transitions
+
+    replicates = list(seeds) if replicates is None else list(replicates)
+    if not (len(outs) == len(seeds) == len(replicates)):
+        raise ValueError(f"need one out folder and replicate per seed: {len(outs)} outs, "
+                         f"{len(seeds)} seeds, {len(replicates)} replicates")
+    setup = _RunSetup.load(data, sim_dir, config, mixer=mixer, mode=mode, seeds=seeds)
+    why = stackable(setup.configs[0])
+    if why:
+        raise ValueError(f"cannot train stacked: {why}; use train_run per seed")
+    cfg0, train, sim = setup.configs[0], setup.train, setup.sim
+    if mode == "online":
+        env = (training_env(sim, train, cfg0, batch_size=batch_cases * len(seeds), seed=seeds[0])
+               if seed_free(cfg0) else
+               [training_env(sim, train, c, batch_size=batch_cases, seed=c.seed)
+                for c in setup.configs])
+        results = run_training_stacked(setup.configs, outs, env=env, case_ids=setup.case_ids,
+                                       resume=resume, progress=progress)
+    else:
+        ts = offline_dataset(training_transitions(sim, train, cfg0), cfg0.learner)
+        results = run_training_stacked(setup.configs, outs, transitions=ts,
+                                       n_actions=setup.levels.n_levels, resume=resume,
+                                       progress=progress)
+    for out, seed, rep in zip(outs, seeds, replicates, strict=True):
+        setup.finish(Path(out), data=data, sim_dir=sim_dir, seed=seed, replicate=rep,
+                     variant=variant)
+    return results
+
+
+@dataclasses.dataclass
+class _RunSetup:
+    """What the runs of one mixer and mode share: their configs (one per seed), the training
+    split, the simulator and the run's action levels."""
+
+    configs: list
+    train: object
+    sim: object
+    levels: object
+    case_ids: object
+
+    @classmethod
+    def load(cls, data: str | Path, sim_dir: str | Path, config, *, mixer: str, mode: str,
+             seeds: Sequence[int]) -> _RunSetup:
+        import numpy as np
+        import torch
+
+        from vdmadrl.data.dataset import load_dataset
+        from vdmadrl.marl.config import TrainConfig
+        from vdmadrl.sim.simulator import load_simulator
+        from vdmadrl.sim.training import run_levels
+
+        torch.set_num_threads(1)
+        base = config or TrainConfig()
+        configs = [dataclasses.replace(base, mode=mode, seed=int(s),
+                                       learner=dataclasses.replace(base.learner, mixer=mixer))
+                   for s in seeds]
+        train = load_dataset(data, split="train")
+        sim = load_simulator(sim_dir)
+        return cls(configs, train, sim, run_levels(sim, train, configs[0]),
+                   np.unique(train["caseid"].to_numpy()))
+
+    def finish(self, out: Path, *, data: str | Path, sim_dir: str | Path, seed: int,
+               replicate: int | None, variant: str) -> None:
+        """The run folder's ``levels.json`` (where its levels are not the simulator's: the
+        evaluation doses its agents through them) and ``inputs.json``."""
+        from vdmadrl.sim.levels import LEVELS_FILE, save_run_levels
+
+        if self.levels is not self.sim.levels:
+            save_run_levels(out, self.levels)
+        else:
+            (out / LEVELS_FILE).unlink(missing_ok=True)
+        write_json(out / "inputs.json", {
+            "data": str(data), "sim": str(sim_dir),
+            "replicate": int(seed if replicate is None else replicate), "variant": variant})
 
 
 def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str | Path],

@@ -35,7 +35,9 @@ class ReproduceConfig:
     Attributes:
         preset: the preset's name (for the record).
         departments: which departments to run ("general", "thoracic").
-        synth_cases: synthetic cases per department (ignored with a ``--source``).
+        synth_cases: synthetic cases per department (ignored with a ``--source``): one
+            number for every department, or a number per department
+            (``{"general": 600, "thoracic": 500}``; :meth:`cases_of`).
         synth_caseend_range_s: recording-length window of the synthetic cases, ``None`` for
             VitalDB's full length mix.
         eval_cases: extra synthetic evaluation patients per department (``None``: none, the
@@ -66,13 +68,18 @@ class ReproduceConfig:
             patients. Empty (the default): one grid with ``train``, the paper's protocol.
         ope: also run the off-policy evaluation (FQE/WIS) of every run.
         batch_cases: cases run in parallel in online training (1 = Algorithm 1 exactly).
+        stack_runs: train the seeds of each mixer x mode as one stacked model, in one worker
+            (:func:`vdmadrl.commands.train_runs_stacked`: the same numbers per run to float
+            rounding, ~1.1-2.2x the throughput at 5 seeds, `benchmarks/train_throughput.py`).
+            False (the default): one worker per run. Runs that cannot be stacked (GRU agents,
+            the value check) are trained one by one either way.
         executor: ``"process"`` (a local process pool) or ``"ray"``.
         jobs: worker processes (``None``: one per core).
     """
 
     preset: str = "quick"
     departments: tuple[str, ...] = ("general", "thoracic")
-    synth_cases: int = 60
+    synth_cases: int | dict[str, int] = 60
     synth_caseend_range_s: tuple[float, float] | None = None
     eval_cases: int | None = None
     seed: int = 0
@@ -90,6 +97,7 @@ class ReproduceConfig:
     variants: dict[str, dict[str, Any]] = field(default_factory=dict)
     ope: bool = True
     batch_cases: int = 16
+    stack_runs: bool = False
     executor: str = "process"
     jobs: int | None = None
 
@@ -116,8 +124,14 @@ class ReproduceConfig:
         bad = sorted(set(self.modes) - {"online", "offline"})
         if bad:
             raise ValueError(f"unknown modes {bad}; use online and/or offline")
-        for name, lo in (("synth_cases", 1), ("n_levels", 2), ("batch_cases", 1), ("seed", 0),
-                         ("sim_ensemble", 1)):
+        if isinstance(self.synth_cases, dict):
+            missing = sorted(set(self.departments) - set(self.synth_cases))
+            if missing:
+                raise ValueError(f"synth_cases gives no count for the departments {missing}")
+        for dept in self.departments:
+            if not self.cases_of(dept) >= 1:
+                raise ValueError(f"synth_cases must be >= 1, got {self.synth_cases!r}")
+        for name, lo in (("n_levels", 2), ("batch_cases", 1), ("seed", 0), ("sim_ensemble", 1)):
             if getattr(self, name) < lo:
                 raise ValueError(f"{name} must be >= {lo}, got {getattr(self, name)!r}")
         if self.train.env.ensemble > self.sim_ensemble:
@@ -162,6 +176,11 @@ class ReproduceConfig:
                 raise ValueError(f"variant {name!r}: {exc}") from None
             grid.append((name, train, modes, reference))
         return grid
+
+    def cases_of(self, department: str) -> int:
+        """The synthetic cases of ``department``."""
+        n = self.synth_cases
+        return int(n[department] if isinstance(n, dict) else n)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from vdmadrl.commands import stackable
 from vdmadrl.io import write_json
 from vdmadrl.seeds import SeedPlan
 from vdmadrl.stages import Stage, StageRunner, plain
@@ -38,8 +39,10 @@ __all__ = [
     "evaluate_stage",
     "prepare_stage",
     "reproduce",
+    "run_dirs",
     "seed_plan",
     "simulator_stage",
+    "stacked_train_stage",
     "synth_stage",
     "train_stage",
 ]
@@ -120,6 +123,31 @@ def train_stage(data: Path, sim_dir: Path, out: Path, *, mixer: str, mode: str, 
     res = train_run(data, sim_dir, out, mixer=mixer, mode=mode, seed=seed, config=config,
                     batch_cases=batch_cases, replicate=replicate, variant=variant)
     return {"n_updates": int(res.n_updates), "env_steps": int(res.env_steps), "out": str(out)}
+
+
+def stacked_train_stage(data: Path, sim_dir: Path, outs: Sequence[Path], *, mixer: str,
+                        mode: str, seeds: Sequence[int], replicates: Sequence[int], config,
+                        batch_cases: int, variant: str = "") -> dict:
+    """The replicates of one mixer x mode trained as one stacked model (`reproduce`'s
+    ``stack_runs``; :func:`vdmadrl.commands.train_runs_stacked`), each from scratch in its
+    own folder; the facts are the runs' mean budget and each run's."""
+    from vdmadrl.commands import train_runs_stacked
+
+    for out in outs:
+        if out.exists():
+            shutil.rmtree(out)
+    res = train_runs_stacked(data, sim_dir, outs, mixer=mixer, mode=mode, seeds=seeds,
+                             config=config, batch_cases=batch_cases, replicates=replicates,
+                             variant=variant)
+    runs = [{"n_updates": int(r.n_updates), "env_steps": int(r.env_steps), "out": str(o)}
+            for r, o in zip(res, outs, strict=True)]
+    return {"n_updates": sum(r["n_updates"] for r in runs) / len(runs),
+            "env_steps": sum(r["env_steps"] for r in runs) / len(runs), "runs": runs}
+
+
+def run_dirs(stage: Stage) -> list[Path]:
+    """The run folders a training stage writes (a stacked stage writes several)."""
+    return list(stage.kwargs["outs"]) if "outs" in stage.kwargs else [stage.kwargs["out"]]
 
 
 def reference_stage(data: Path, sim_dir: Path, out: Path, *, algo: str, n_steps: int, seed: int,
@@ -229,7 +257,7 @@ def _department_stages(runner: StageRunner, config, plan: SeedPlan, out: Path, d
         cohort = out / "cohort" / dept
         true_patients = (cohort / "true_patients.parquet",)
         runner.run(Stage(f"cohort-{dept}", synth_stage,
-                         {"out": cohort, "department": dept, "n_cases": config.synth_cases,
+                         {"out": cohort, "department": dept, "n_cases": config.cases_of(dept),
                           "seed": plan.seed(f"synth/{dept}"),
                           "caseend_range_s": config.synth_caseend_range_s},
                          [cohort / "cases.csv", *true_patients], options={"n_jobs": config.jobs},
@@ -312,6 +340,24 @@ def _train_stages(config, plan: SeedPlan, out: Path, d: _Department) -> dict[str
                 [base / f"offline-s{rep}" / "model.pt"], after=[f"simulator-{d.name}"])
                 for rep in config.seeds if "offline" in modes]
             continue
+        why = stackable(train) if config.stack_runs else "stack_runs is off"
+        if why is None:  # the replicates of a mixer x mode as one stacked model
+            stages[variant] = [Stage(
+                f"train-{tag}-{mixer}-{mode}", stacked_train_stage,
+                {"data": d.data, "sim_dir": d.sim,
+                 "outs": [base / f"{mixer}-{mode}-s{rep}" for rep in config.seeds],
+                 "mixer": mixer, "mode": mode,
+                 "seeds": [plan.seed(f"train/{d.name}/{mixer}/{mode}/{rep}")
+                           for rep in config.seeds],
+                 "replicates": [int(rep) for rep in config.seeds], "config": train,
+                 "batch_cases": config.batch_cases, **({"variant": variant} if variant else {})},
+                [base / f"{mixer}-{mode}-s{rep}" / "model.pt" for rep in config.seeds],
+                after=[f"simulator-{d.name}"])
+                for mixer in config.mixers for mode in modes]
+            continue
+        if config.stack_runs:
+            log.info("%s%s: runs trained one by one: %s", d.name,
+                     f" {variant}" if variant else "", why)
         stages[variant] = [Stage(
             f"train-{tag}-{mixer}-{mode}-s{rep}", train_stage,
             {"data": d.data, "sim_dir": d.sim, "out": base / f"{mixer}-{mode}-s{rep}",
@@ -334,7 +380,7 @@ def _evaluate_stages(config, plan: SeedPlan, d: _Department,
         stages.append(Stage(
             f"evaluate-{d.name}-{variant}" if variant else f"evaluate-{d.name}", evaluate_stage,
             {"data": d.data, "sim_dir": d.sim, "out": out,
-             "run_dirs": [s.kwargs["out"] for s in runs],
+             "run_dirs": [o for s in runs for o in run_dirs(s)],
              "true_patients": list(d.true_patients), "extra_test": list(d.extra_test),
              "seed": plan.seed(f"evaluate/{d.name}"), **({} if config.ope else {"ope": False})},
             [out / "rollouts.parquet", out / "case_metrics.csv", out / "ope.csv"],
@@ -445,9 +491,9 @@ def _write_ablation_report(out: Path, config, runner: StageRunner,
                 b["n_updates"] += facts.get("n_updates", float("nan"))
                 b["env_steps"] += facts.get("env_steps", float("nan"))
                 b["n"] += 1
-                check = st.kwargs["out"] / "value_check.csv"
-                if check.exists():  # the last value check: Q_tot(s_0) against the MC return
-                    last = pd.read_csv(check).tail(1)
+                for run in run_dirs(st):  # the last value check: Q_tot(s_0) against MC
+                    check = run / "value_check.csv"
+                    last = pd.read_csv(check).tail(1) if check.exists() else ()
                     if len(last):
                         b["q"].append(float(last["q_tot_start"].iloc[0]))
                         b["mc"].append(float(last["mc_return_start"].iloc[0]))

@@ -382,8 +382,10 @@ def reproduce_intro(config: Any, *, departments: Sequence[str], synthetic: bool,
                     skipped: Mapping[str, str]) -> str:
     """The first paragraph of the `reproduce` report: what was run, on which patients, and
     which departments were skipped and why."""
-    data = (f"{config.synth_cases} synthetic cases each" if synthetic
-            else "cases from the given source")
+    counts = sorted({config.cases_of(d) for d in departments})
+    data = ("cases from the given source" if not synthetic else
+            f"{counts[0]} synthetic cases each" if len(counts) == 1 else
+            "synthetic cases " + ", ".join(f"{config.cases_of(d)} ({d})" for d in departments))
     text = (f"Preset `{config.preset}`: {len(departments)} department(s) ({', '.join(departments)}), "
             f"{data}, patient model `{config.sim_model}`, {len(config.mixers)} mixers x "
             f"{len(config.modes)} modes x {len(config.seeds)} seed(s). "

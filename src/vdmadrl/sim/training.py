@@ -29,7 +29,7 @@ from vdmadrl.sim.inputs import AgentInputs, InputsEnv, with_logged_inputs
 from vdmadrl.sim.reward import RewardFn, get_reward
 from vdmadrl.sim.spaces import ActionLevels, Transitions, transitions_from_dataset
 
-__all__ = ["run_levels", "train_dynamics", "train_reward", "training_env",
+__all__ = ["run_levels", "seed_free", "train_dynamics", "train_reward", "training_env",
            "training_transitions", "value_check_env", "wrap_env"]
 
 
@@ -68,6 +68,14 @@ def train_dynamics(sim: Any, train: pd.DataFrame, config: Any, *, seed: int) -> 
         return physiology
     return MixedDynamics(model, physiology, physiology_fraction=env.physiology_fraction,
                          seed=seed)
+
+
+def seed_free(config: Any) -> bool:
+    """Whether the online training env's transitions ignore the run seed: the learned model
+    alone (no physiology, ensemble or residual noise), so that the envs of several runs can be
+    one env of all their slots (:func:`vdmadrl.commands.train_runs_stacked`)."""
+    env = config.env
+    return env.source == "model" and env.ensemble == 1 and not env.residual_noise
 
 
 def train_reward(config: Any) -> RewardFn:
