@@ -30,7 +30,7 @@ FAST = {
 
 @pytest.fixture(scope="module")
 def fitted(train_pairs):
-    return {n: make_model(n, random_state=0, **FAST[n]).fit(train_pairs.X, train_pairs.Y)
+    return {n: make_model(n, random_state=0, **FAST[n]).fit_pairs(train_pairs)
             for n in MODEL_NAMES}
 
 
@@ -104,6 +104,71 @@ def test_sequence_training_is_deterministic(train_pairs):
     a = make_model("transformer", **kw).fit(train_pairs.X, train_pairs.Y)
     b = make_model("transformer", **kw).fit(train_pairs.X, train_pairs.Y)
     assert a.loss_curve_ == b.loss_curve_
+
+
+def test_fit_pairs_gives_sequence_models_the_windows_predict_runs_reads(train_pairs):
+    """`sim compare` used to fit the sequence models on (N, F) rows, i.e. on windows of one
+    repeated row, and then predicted on real windows. fit_pairs gives ``_fit`` the windows
+    of make_windows (each row's history within its run), with ``rows`` the windows of the
+    full pairs at those rows (a bootstrap's repeated case keeps its own history), and the
+    case ids as groups; a tabular model gets the rows themselves."""
+    from vdmadrl.sim.baselines import GRUPatientModel
+    from vdmadrl.sim.features import make_windows
+
+    seen = {}
+
+    class Spy(GRUPatientModel):
+        def _fit(self, X, Y, groups=None):
+            seen.update(X=X, groups=groups)
+            super()._fit(X, Y, groups)
+
+    m = Spy(epochs=1, window=4, hidden=8, n_layers=1, max_train_rows=300, random_state=0)
+    windows = make_windows(train_pairs.X, train_pairs.segment, 4)
+    m.fit_pairs(train_pairs)
+    np.testing.assert_array_equal(seen["X"], windows)
+    np.testing.assert_array_equal(seen["groups"], train_pairs.caseid)
+    rows = np.array([5, 5, 0, len(train_pairs) - 1])
+    m.fit_pairs(train_pairs, rows)
+    np.testing.assert_array_equal(seen["X"], windows[rows])
+    np.testing.assert_array_equal(seen["groups"], train_pairs.caseid[rows])
+    rf = make_model("rf", n_estimators=2, random_state=0)
+    np.testing.assert_array_equal(rf.fit_pairs(train_pairs, rows).predict(train_pairs.X),
+                                  make_model("rf", n_estimators=2, random_state=0).fit(
+                                      train_pairs.X[rows], train_pairs.Y[rows]).predict(
+                                      train_pairs.X))
+
+
+def test_early_stopping_holds_out_cases_and_keeps_the_best_epoch(train_pairs):
+    """patience 1 over at most 8 epochs at a large learning rate (so the validation MSE turns
+    up early). Expected from the rule: one validation MSE per epoch run; best_epoch_ is its
+    argmin + 1; training ran all 8 epochs or stopped exactly ``patience`` epochs after the
+    best; the held-out cases (``_held_out_cases`` with the model's seed) are not trained on
+    (n_train_rows_ counts the other cases' windows); and the kept weights are the best
+    epoch's: their MSE on the held-out windows, in standardized delta units, is
+    val_curve_[best_epoch_ - 1]. Without groups it is an error naming fit_pairs."""
+    from vdmadrl.sim.baselines import _held_out_cases
+    from vdmadrl.sim.features import make_windows
+
+    kw = dict(epochs=8, window=3, hidden=8, n_layers=1, lr=0.05, patience=1,
+              val_fraction=0.3, random_state=4)
+    m = make_model("gru", **kw).fit_pairs(train_pairs)
+    assert len(m.val_curve_) == m.epochs_run_ == len(m.loss_curve_)
+    assert m.best_epoch_ == int(np.argmin(m.val_curve_)) + 1
+    assert m.epochs_run_ == 8 or m.epochs_run_ - m.best_epoch_ == 1
+    held = _held_out_cases(train_pairs.caseid, 0.3, 4)
+    assert 0 < held.sum() < len(held) and m.n_train_rows_ == int((~held).sum())
+    W = make_windows(train_pairs.X, train_pairs.segment, 3)[held]
+    current = W[:, -1][:, [STATE.index(c) for c in NEXT_STATE]]
+    pred = (m.predict(W) - current - m.y_mean_) / m.y_scale_
+    true = (train_pairs.Y[held] - current - m.y_mean_) / m.y_scale_
+    assert float(np.mean((pred - true) ** 2)) == pytest.approx(m.val_curve_[m.best_epoch_ - 1],
+                                                             rel=1e-4)
+    with pytest.raises(ValueError, match="fit_pairs"):
+        make_model("gru", **kw).fit(train_pairs.X, train_pairs.Y)
+    assert _held_out_cases(np.repeat(np.arange(10), 3), 0.1, 0).sum() == 3      # 1 case
+    assert _held_out_cases(np.repeat(np.arange(10), 3), 0.99, 0).sum() == 27    # 9 of 10
+    with pytest.raises(ValueError, match="at least 2 training cases"):
+        _held_out_cases(np.zeros(5), 0.1, 0)
 
 
 def _pk_frame(n_cases: int = 6, n_steps: int = 80, seed: int = 0) -> tuple[pd.DataFrame, dict]:

@@ -49,7 +49,7 @@ from sklearn.base import BaseEstimator
 from sklearn.utils.validation import check_is_fitted
 
 from vdmadrl.signals import NEXT_STATE
-from vdmadrl.sim.features import NEXT_STATE_IN_STATE, FeatureSet, make_windows
+from vdmadrl.sim.features import NEXT_STATE_IN_STATE, FeatureSet, Pairs, make_windows
 
 __all__ = ["TARGETS", "PatientModel"]
 
@@ -68,12 +68,19 @@ class PatientModel(BaseEstimator):
     * ``name``: the registry key (``"rf"``, ``"gbr"``, ...);
     * ``predicts``: the outputs the model predicts (the others come back NaN);
     * ``stateful``: :meth:`advance` carries hidden state that :meth:`predict` cannot see
-      (PK/PD), so one-step predictions along a case must run through :meth:`advance`.
+      (PK/PD), so one-step predictions along a case must run through :meth:`advance`;
+    * ``uses_groups``: ``_fit(X, Y, groups)`` takes the rows' case ids (to hold out a
+      validation split of cases); the others get ``_fit(X, Y)``.
+
+    Fit on :class:`~vdmadrl.sim.features.Pairs` with :meth:`fit_pairs`, which builds the
+    windows a model with history reads (as :meth:`predict_runs` does for prediction) and
+    passes the case ids.
     """
 
     name: ClassVar[str] = ""
     predicts: ClassVar[tuple[str, ...]] = NEXT_STATE
     stateful: ClassVar[bool] = False
+    uses_groups: ClassVar[bool] = False
 
     # ---- contract -------------------------------------------------------------------------
 
@@ -95,8 +102,20 @@ class PatientModel(BaseEstimator):
         """(N, 9) the values at t of the predicted signals, from (N, F) or (N, W, F) input."""
         return self._rows(X)[:, NEXT_STATE_IN_STATE].astype(np.float64)
 
-    def fit(self, X: np.ndarray, Y: np.ndarray) -> PatientModel:
-        """Fit on ``X`` (N, F) or (N, W, F) and ``Y`` (N, 9); returns ``self``."""
+    def fit_pairs(self, pairs: Pairs, rows: np.ndarray | None = None) -> PatientModel:
+        """Fit on the pairs ``pairs`` (those at the indices ``rows``, repeats allowed: a
+        bootstrap) with their history: a model of window W > 1 gets each row's window within
+        its run of consecutive pairs (:func:`make_windows`, built before the rows are
+        selected), the one :meth:`predict_runs` gives it; and the case ids as ``groups``."""
+        X = pairs.X if self.window_length == 1 else make_windows(pairs.X, pairs.segment,
+                                                                 self.window_length)
+        idx = slice(None) if rows is None else np.asarray(rows)
+        return self.fit(X[idx], pairs.Y[idx], groups=pairs.caseid[idx])
+
+    def fit(self, X: np.ndarray, Y: np.ndarray, *, groups: np.ndarray | None = None
+            ) -> PatientModel:
+        """Fit on ``X`` (N, F) or (N, W, F) and ``Y`` (N, 9); returns ``self``. ``groups``:
+        (N,) case ids, for the models that hold out cases (``uses_groups``)."""
         fs = self._feature_set()
         X = self._check_X(X, fs)
         Y = np.asarray(Y, dtype=np.float64)
@@ -108,9 +127,14 @@ class PatientModel(BaseEstimator):
             raise ValueError("need at least 2 training rows")
         if not np.isfinite(Y).all():
             raise ValueError("Y contains NaN or infinite values; build pairs with make_pairs")
+        if groups is not None and np.shape(groups) != (len(X),):
+            raise ValueError(f"groups must have shape ({len(X)},), got {np.shape(groups)}")
         if self._target() == "delta":
             Y = Y - self._current(X)
-        self._fit(X, Y)
+        if self.uses_groups:
+            self._fit(X, Y, groups)
+        else:
+            self._fit(X, Y)
         self.feature_set_ = fs
         self.n_features_in_ = fs.n_inputs
         self.n_outputs_ = fs.n_outputs

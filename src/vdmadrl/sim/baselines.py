@@ -99,6 +99,19 @@ def _subsample_rows(model: str, X: np.ndarray, Y: np.ndarray, max_rows: int | No
     return X[idx], Y[idx]
 
 
+def _held_out_cases(groups: np.ndarray, fraction: float, random_state: int | None) -> np.ndarray:
+    """(N,) bool: the rows of a seeded ``fraction`` of the cases in ``groups`` (at least one
+    case, and at least one left to train on)."""
+    cases = np.unique(groups)
+    if cases.size < 2:
+        raise ValueError(f"early stopping needs at least 2 training cases, got {cases.size}")
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"val_fraction must be in (0, 1), got {fraction}")
+    n = min(max(1, round(fraction * cases.size)), cases.size - 1)
+    held = np.random.default_rng(random_state).choice(cases, size=n, replace=False)
+    return np.isin(groups, held)
+
+
 # ---------------------------------------------------------------------------------------------
 # tabular
 # ---------------------------------------------------------------------------------------------
@@ -304,15 +317,28 @@ def _build_network(kind: str, n_in: int, n_out: int, window: int, hidden: int, n
 
 
 class _SequencePatientModel(PatientModel):
-    """Shared fit/predict/save of the torch sequence models."""
+    """Shared fit/predict/save of the torch sequence models.
+
+    Training runs ``epochs`` passes of Adam on the MSE. With ``patience`` (default None: all
+    ``epochs``, the short fixed schedule) a seeded ``val_fraction`` of the training *cases*
+    (the ``groups`` of :meth:`~vdmadrl.sim.base.PatientModel.fit_pairs`) is held out: after
+    each epoch the validation MSE is measured, training stops once it has not improved for
+    ``patience`` epochs, and the weights of the best epoch are kept (``val_curve_``,
+    ``best_epoch_``; ``epochs_run_`` counts the epochs trained). The held-out cases are not
+    trained on.
+    """
 
     kind: ClassVar[str] = ""
+    uses_groups: ClassVar[bool] = True
 
     def __init__(self, *, window: int = 10, hidden: int = 64, n_layers: int = 2,
                  n_heads: int = 4, dropout: float = 0.0, epochs: int = 10,
                  batch_size: int = 256, lr: float = 1e-3, weight_decay: float = 0.0,
-                 max_train_rows: int | None = None, target: str = "delta",
+                 max_train_rows: int | None = None, patience: int | None = None,
+                 val_fraction: float = 0.1, target: str = "delta",
                  feature_set: str = "dose", random_state: int | None = None) -> None:
+        self.patience = patience
+        self.val_fraction = val_fraction
         self.window = window
         self.hidden = hidden
         self.n_layers = n_layers
@@ -332,12 +358,23 @@ class _SequencePatientModel(PatientModel):
         return _build_network(self.kind, fs.n_inputs, fs.n_outputs, self.window, self.hidden,
                               self.n_layers, self.n_heads, self.dropout)
 
-    def _fit(self, X: np.ndarray, Y: np.ndarray) -> None:
+    def _fit(self, X: np.ndarray, Y: np.ndarray, groups: np.ndarray | None = None) -> None:
         import torch
 
         if self.window < 1 or self.epochs < 1:
             raise ValueError("window and epochs must be >= 1")
+        if self.patience is not None and self.patience < 1:
+            raise ValueError(f"patience must be >= 1 or None, got {self.patience}")
         W = self._windows(X)
+        val = None
+        if self.patience is not None:
+            if groups is None:
+                raise ValueError(f"{self.name}: patience needs the training cases to hold some "
+                                 "out; fit with fit_pairs(pairs) (or fit(..., groups=caseids))")
+            held = _held_out_cases(np.asarray(groups), self.val_fraction, self.random_state)
+            val, (W, Y) = (W[held], Y[held]), (W[~held], Y[~held])
+            log.info("%s: %d windows of %d held-out cases for early stopping", self.name,
+                     len(val[0]), np.unique(np.asarray(groups)[held]).size)
         W, Y = _subsample_rows(self.name, W, Y, self.max_train_rows, self.random_state,
                                what="windows")
         self.n_train_rows_ = len(W)
@@ -353,7 +390,11 @@ class _SequencePatientModel(PatientModel):
         xt = torch.from_numpy(((W - self.x_mean_) / self.x_scale_).astype(np.float32))
         yt = torch.from_numpy(((Y - self.y_mean_) / self.y_scale_).astype(np.float32))
         opt = torch.optim.Adam(net.parameters(), lr=self.lr, weight_decay=self.weight_decay)
-        self.loss_curve_ = []
+        self.loss_curve_, self.val_curve_ = [], []
+        self.best_epoch_, best, best_state = None, np.inf, None
+        if val is not None:
+            xv = torch.from_numpy(((val[0] - self.x_mean_) / self.x_scale_).astype(np.float32))
+            yv = torch.from_numpy(((val[1] - self.y_mean_) / self.y_scale_).astype(np.float32))
         t0 = time.perf_counter()
         net.train()
         for epoch in range(self.epochs):
@@ -369,6 +410,25 @@ class _SequencePatientModel(PatientModel):
             self.loss_curve_.append(total / len(xt))
             log.info("%s epoch %d/%d: train MSE %.4f (%.0f s)", self.name, epoch + 1,
                      self.epochs, self.loss_curve_[-1], time.perf_counter() - t0)
+            if val is None:
+                continue
+            net.eval()
+            with torch.no_grad():
+                mse = sum(float(torch.nn.functional.mse_loss(net(xv[s:s + 4096]), yv[s:s + 4096],
+                                                             reduction="sum"))
+                          for s in range(0, len(xv), 4096)) / max(yv.numel(), 1)
+            net.train()
+            self.val_curve_.append(mse)
+            if mse < best:
+                best, self.best_epoch_ = mse, epoch + 1
+                best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+            elif epoch + 1 - self.best_epoch_ >= self.patience:
+                log.info("%s: stopped after epoch %d, best validation MSE %.4f at epoch %d",
+                         self.name, epoch + 1, best, self.best_epoch_)
+                break
+        self.epochs_run_ = len(self.loss_curve_)
+        if best_state is not None:
+            net.load_state_dict(best_state)
         net.eval()
         self.network_ = net
 
@@ -390,6 +450,7 @@ class _SequencePatientModel(PatientModel):
         return {"payload": "weights.npz", "x_mean": self.x_mean_.tolist(),
                 "x_scale": self.x_scale_.tolist(), "y_mean": self.y_mean_.tolist(),
                 "y_scale": self.y_scale_.tolist(), "loss_curve": self.loss_curve_,
+                "val_curve": self.val_curve_, "best_epoch": self.best_epoch_,
                 "n_train_rows": self.n_train_rows_}
 
     def _load_payload(self, directory: Path, meta: dict[str, Any]) -> None:
@@ -404,6 +465,9 @@ class _SequencePatientModel(PatientModel):
         for k in ("x_mean", "x_scale", "y_mean", "y_scale"):
             setattr(self, k + "_", np.asarray(meta[k]))
         self.loss_curve_ = list(meta["loss_curve"])
+        self.val_curve_ = list(meta.get("val_curve", []))  # models saved before patience
+        self.best_epoch_ = meta.get("best_epoch")
+        self.epochs_run_ = len(self.loss_curve_)
         self.n_train_rows_ = meta["n_train_rows"]
 
 

@@ -135,7 +135,7 @@ def fit_model(
     model = make_model(name, feature_set=feature_set, **params)
     pairs = make_pairs(df, feature_set, split="train")
     t0 = time.perf_counter()
-    residuals = fit_with_residuals(model, pairs)  # model.fit(pairs.X, pairs.Y), and residuals
+    residuals = fit_with_residuals(model, pairs)  # model.fit_pairs(pairs), and residuals
     fit_s = time.perf_counter() - t0
     info = {"dataset": {"n_train_pairs": len(pairs), "n_train_cases": len(np.unique(pairs.caseid)),
                         "departments": sorted(map(str, df["department"].unique()))},
@@ -343,7 +343,8 @@ class Predictions:
         one_step, open_loop: model -> (N, 9) predictions of the test pairs' next signals
             (NaN where the model predicts nothing: a signal it lacks, beyond the horizon).
         importances: model -> (F,) feature importances, for the models that have them.
-        fit_times: one row per model: fit_s, predict_s (s), n_train_rows, params (JSON).
+        fit_times: one row per model: fit_s, predict_s (s), n_train_rows, epochs_run and
+            best_epoch (sequence models; best_epoch with early stopping), params (JSON).
     """
 
     one_step: dict[str, np.ndarray]
@@ -374,7 +375,7 @@ def fit_and_predict(train: Pairs, test: Pairs, models: tuple[str, ...] | list[st
         kw = {"random_state": seed, **params.get(name, {})}
         model = make_model(name, feature_set=feature_set.volume_input, **kw)
         t0 = time.perf_counter()
-        model.fit(train.X, train.Y)
+        model.fit_pairs(train)  # the windows of a sequence model, as predict_runs builds
         fit_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         one_step[name] = model.predict_runs(test.X, test.segment)
@@ -384,6 +385,8 @@ def fit_and_predict(train: Pairs, test: Pairs, models: tuple[str, ...] | list[st
             importances[name] = np.asarray(model.feature_importances_)
         fit_rows.append({"model": name, "fit_s": fit_s, "predict_s": pred_s,
                          "n_train_rows": int(getattr(model, "n_train_rows_", len(train))),
+                         "epochs_run": getattr(model, "epochs_run_", None),
+                         "best_epoch": getattr(model, "best_epoch_", None),
                          "params": json.dumps(model.get_params(deep=False), default=str)})
         if save_dir is not None:
             from vdmadrl.sim.io import save_model
@@ -506,6 +509,13 @@ def write_tables(result: CompareResult, out_dir: str | Path, *, scale: tuple[flo
     sub = result.fit_times[result.fit_times["n_train_rows"] < n_train_rows]
     notes = [f"{r.model} was fitted on a random subsample of {r.n_train_rows:,} of the "
              f"{n_train_rows:,} training rows." for r in sub.itertuples()]
+    for r in result.fit_times.itertuples():
+        if pd.notna(getattr(r, "best_epoch", None)):
+            notes.append(f"{r.model} stopped early: {int(r.epochs_run)} epochs, the weights of "
+                         f"epoch {int(r.best_epoch)} (the best validation MSE on held-out "
+                         f"training cases).")
+        elif pd.notna(getattr(r, "epochs_run", None)):
+            notes.append(f"{r.model} was trained for a fixed {int(r.epochs_run)} epochs.")
     report = tables_report(result.tables, result.winners, n_test_cases=n_test_cases,
                            scale=scale, notes=notes)
     paths["markdown"] = out / "tables.md"

@@ -169,7 +169,7 @@ def _oob_residuals(model: PatientModel, rf: Any, pairs: Pairs) -> Residuals | No
 
 
 def fit_with_residuals(model: PatientModel, pairs: Pairs) -> Residuals:
-    """Fit ``model`` on ``pairs`` (exactly as ``model.fit(pairs.X, pairs.Y)``) and return its
+    """Fit ``model`` on ``pairs`` (exactly as ``model.fit_pairs(pairs)``) and return its
     one-step training residuals: out of bag for a bootstrapped random forest, else in sample.
 
     The forest's sklearn object is needed for the out-of-bag predictions: it is kept through
@@ -182,7 +182,7 @@ def fit_with_residuals(model: PatientModel, pairs: Pairs) -> Residuals:
         keep = model.keep_sklearn
         model.set_params(keep_sklearn=True)
         try:
-            model.fit(pairs.X, pairs.Y)
+            model.fit_pairs(pairs)
         finally:
             model.set_params(keep_sklearn=keep)
         rf = model.sklearn_ if keep else model.__dict__.pop("sklearn_")
@@ -190,7 +190,7 @@ def fit_with_residuals(model: PatientModel, pairs: Pairs) -> Residuals:
         if res is not None:
             return res
     else:
-        model.fit(pairs.X, pairs.Y)
+        model.fit_pairs(pairs)
     pred = model.predict_runs(pairs.X, pairs.segment)
     return Residuals(pred - pairs.Y, "in_sample")
 
@@ -234,7 +234,7 @@ def fit_members(name: str, pairs: Pairs, *, n_members: int, seed: int,
         rs = int(rng.integers(2**31 - 1))
         model = make_model(name, feature_set=fs.volume_input,
                            **{**(params or {}), "random_state": rs})
-        model.fit(pairs.X[idx], pairs.Y[idx])
+        model.fit_pairs(pairs, idx)
         log.info("ensemble member %d/%d fitted on %d pairs", m, n_members - 1, len(idx))
         out.append((model, rs))
     return out
