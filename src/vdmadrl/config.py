@@ -260,6 +260,13 @@ ROBUST_VARIANTS: dict[str, dict[str, Any]] = {
     # a posteriori (docs/robust, first 16 variants): the two options that helped online
     "inputs_dr": {"set": [f"inputs.features={_ERROR_INPUTS}", "env.source=physiology"],
                   "modes": ["online"]},
+    # a posteriori (docs/robust, 22 variants): online, the three options that helped (the
+    # error inputs, domain randomization, a longer budget) with 10x the quick budget; offline,
+    # the error inputs with per-kg levels (the two that did not hurt offline)
+    "combo_online": {"set": [f"inputs.features={_ERROR_INPUTS}", "env.source=physiology",
+                             "online.n_epochs=30"], "modes": ["online"]},
+    "combo_offline": {"set": [f"inputs.features={_ERROR_INPUTS}", "env.levels_per_kg=true"],
+                      "modes": ["offline"]},
     "best_online": {"set": [f"inputs.features={_ERROR_INPUTS}", "env.source=physiology",
                             "env.reward_sigma=10.0"], "modes": ["online"]},
     "best_offline": {"set": [f"inputs.features={_ERROR_INPUTS}", "learner.cql_alpha=1.0",
