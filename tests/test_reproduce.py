@@ -83,7 +83,8 @@ def test_rerun_skips_current_stages(smoke, tmp_path):
 
 def test_presets_and_overrides():
     cfg = resolve("paper")
-    assert cfg.mixers == paper_mixers() and cfg.modes == ("online", "offline") and len(cfg.seeds) == 3
+    assert cfg.mixers == paper_mixers() and cfg.modes == ("online", "offline") and len(cfg.seeds) == 5
+    assert cfg.stack_runs and (cfg.cases_of("general"), cfg.cases_of("thoracic")) == (610, 483)
     assert resolve("quick", seed=5).seed == 5
     with pytest.raises(ValueError, match="unknown preset"):
         resolve("huge")

@@ -216,11 +216,17 @@ def _presets() -> dict[str, ReproduceConfig]:
             model_params={"rf": {"n_estimators": 50}, "gru": {"epochs": 5},
                           "transformer": {"epochs": 5}, "gru_trans": {"epochs": 5}},
             train=quick_train),
-        # the paper's scale: 1,000 synthetic cases per department, 100-tree forest, 3 seeds
+        # the paper's scale: cohorts sized so that preprocessing keeps about the paper's 550
+        # General / 459 Thoracic cases (measured at seed 0: 600 -> 542 kept, 500 -> 475), a
+        # 100-tree forest, all 8 patient models (the sequence models with early stopping on
+        # held-out training cases), 7 mixers x 2 modes x 5 seeds, each mixer x mode's seeds
+        # trained as one stacked model
         "paper": ReproduceConfig(
-            preset="paper", synth_cases=SYNTH["paper"].n_cases,
+            preset="paper", synth_cases=dict(PAPER_CASES),
             synth_caseend_range_s=SYNTH["paper"].caseend_range_s, eval_cases=None,
-            model_params={"rf": {"n_estimators": 100}}, seeds=(0, 1, 2),
+            model_params={"rf": {"n_estimators": 100}, **{
+                m: {"epochs": 10, "patience": 2} for m in ("gru", "transformer", "gru_trans")}},
+            seeds=(0, 1, 2, 3, 4), stack_runs=True,
             train=TrainConfig(online=OnlineConfig(n_epochs=10), tensorboard=False)),
         # the ablation of the robust-agent options (docs/robust): the quick preset's cohorts
         # and training, 3 mixers x 2 modes x 3 seeds per variant, judged on >= 100 true
@@ -234,6 +240,11 @@ def _presets() -> dict[str, ReproduceConfig]:
             variants=ROBUST_VARIANTS),
     }
 
+
+PAPER_CASES: dict[str, int] = {"general": 610, "thoracic": 483}
+"""Synthetic cases per department of the ``paper`` preset: preprocessing keeps ~90 % of General
+and ~95 % of Thoracic cases (600 -> 542 and 500 -> 475 at seed 0), so these give about the
+paper's 550 and 459."""
 
 _ERROR_INPUTS = '["bis_error","bis_error_integral","bis_error_slope"]'
 _LONG = ["online.n_epochs=9", "offline.n_updates=9000"]  # 3x the quick budget

@@ -134,6 +134,8 @@ def td_loss(nets: LearnerNets, batch: TransitionBatch, *, config: LearnerConfig,
     batch; the module docstring lists its terms). No ``.item()``, no data-dependent control
     flow: it also runs under ``torch.func.vmap`` over stacked parameters.
 
+    The feed-forward agents' values, then :func:`mixing_loss`.
+
     Args:
         nets: online and target agents and mixer.
         batch: ``B`` transitions (validated by the caller).
@@ -148,20 +150,43 @@ def td_loss(nets: LearnerNets, batch: TransitionBatch, *, config: LearnerConfig,
         (``td_loss``, ``q_tot_mean``, ``target_mean``, ``td_abs_mean`` and the terms of the
         mixer's loss), detached.
     """
+    q = nets.agents(batch.state, batch.last_actions)                 # (B, N, K)
+    with torch.no_grad():
+        q2_target = nets.target_agents(batch.next_state, batch.actions)  # input at t+1: u_t
+        q2_select = nets.agents(batch.next_state, batch.actions) if config.double_q else q2_target
+    return mixing_loss(nets.mixer, nets.target_mixer, batch, q, q2_target, q2_select,
+                       config=config, mixer_cls=mixer_cls, avail_actions=avail_actions,
+                       allowed=allowed, joint=joint)
+
+
+def mixing_loss(mixer: Mixer, target_mixer: Mixer, batch: TransitionBatch, q: torch.Tensor,
+                q2_target: torch.Tensor, q2_select: torch.Tensor, *, config: LearnerConfig,
+                mixer_cls: type[Mixer], avail_actions: torch.Tensor,
+                allowed: torch.Tensor | None = None, joint: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The loss terms of the module docstring given the agents' values, whatever the agents
+    (feed-forward, :func:`td_loss`; recurrent, :meth:`vdmadrl.marl.recurrent.RecurrentLearner.loss`,
+    on its unrolled steps flattened into ``B`` transitions).
+
+    Args:
+        mixer, target_mixer: the online and target mixers.
+        batch: ``B`` transitions (``mask`` weights each one; None: all count).
+        q: ``(B, N, K)`` the online agents' values at ``s`` (with their graph).
+        q2_target, q2_select: ``(B, N, K)`` the target and the online agents' values at
+            ``s'`` (no graph); ``u'`` is the argmax of ``q2_select`` (double Q), valued by
+            ``q2_target``.
+        config, mixer_cls, avail_actions, allowed, joint: as :func:`td_loss`.
+    Returns:
+        As :func:`td_loss`.
+    """
     cfg, cls = config, mixer_cls
     k = avail_actions.shape[1]
-    agents, mixer, target_agents, target_mixer = (nets.agents, nets.mixer, nets.target_agents,
-                                                  nets.target_mixer)
     s, a, la, s2, mask = batch.state, batch.actions, batch.last_actions, batch.next_state, batch.mask
     a_oh = one_hot(a, k)
-
-    q = agents(s, la)                                            # (B, N, K)
     chosen = q.gather(2, a.unsqueeze(2)).squeeze(2)              # (B, N)
     max_now, greedy_now = masked_q(q.detach(), avail_actions).max(dim=-1)  # (B, N)
 
     with torch.no_grad():
-        q2_target = target_agents(s2, a)                         # agents' input at t+1: u_t
-        q2_select = agents(s2, a) if cfg.double_q else q2_target
         greedy_next = masked_q(q2_select, avail_actions, allowed).argmax(dim=-1)
         if cls.has_central_q:
             next_value = target_mixer.central_q(s2, a, greedy_next)
@@ -219,7 +244,170 @@ def td_loss(nets: LearnerNets, batch: TransitionBatch, *, config: LearnerConfig,
     return loss, out
 
 
-class Learner:
+class LearnerBase:
+    """What every learner holds and does, whatever its agents: the mixer and the targets, the
+    available levels, the optimiser, the gradient step with its clip and target updates, the
+    joint tables and the checkpoint. Subclasses set ``agent`` (the ``LearnerConfig.agent``
+    they hold) and build their agents in :meth:`_make_agents`.
+
+    Args:
+        n_agents: N (2: propofol, remifentanil).
+        n_actions: K action levels per agent (the largest if they differ; see
+            ``config.n_actions_per_agent``).
+        state_dim: S.
+        config: the learner configuration.
+        seed: seeds the parameter initialisation (inside a forked torch RNG, so the global
+            torch RNG is left untouched); the update itself uses no randomness.
+    """
+
+    agent: str = ""
+
+    def __init__(self, *, n_agents: int, n_actions: int, state_dim: int,
+                 config: LearnerConfig, seed: int = 0):
+        if config.agent != self.agent:
+            raise ValueError(self._wrong_agent(config.agent))
+        self.n_agents, self.n_actions, self.state_dim = n_agents, n_actions, state_dim
+        self.config = config
+        self.seed = seed
+        self.mixer_cls = mixer_class(config.mixer)
+        avail = torch.ones(n_agents, n_actions, dtype=torch.bool)
+        if config.n_actions_per_agent is not None:
+            if len(config.n_actions_per_agent) != n_agents or max(config.n_actions_per_agent) > n_actions:
+                raise ValueError(f"n_actions_per_agent {config.n_actions_per_agent} must have "
+                                 f"{n_agents} entries, each <= n_actions={n_actions}")
+            for i, k in enumerate(config.n_actions_per_agent):
+                avail[i, k:] = False
+        self.avail_actions = avail
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.agents = self._make_agents()
+            self.mixer = make_mixer(config.mixer, n_agents=n_agents, state_dim=state_dim,
+                                    n_actions=n_actions, **config.mixer_kwargs)
+        self.target_agents = copy.deepcopy(self.agents)
+        self.target_mixer = copy.deepcopy(self.mixer)
+        for p in (*self.target_agents.parameters(), *self.target_mixer.parameters()):
+            p.requires_grad_(False)
+        self.params = [*self.agents.parameters(), *self.mixer.parameters()]
+        if config.optimizer == "adam":
+            self.optimizer: torch.optim.Optimizer = torch.optim.Adam(
+                self.params, lr=config.lr, eps=config.adam_eps, foreach=True)
+        else:
+            self.optimizer = torch.optim.RMSprop(self.params, lr=config.lr,
+                                                 alpha=config.rmsprop_alpha, eps=config.rmsprop_eps,
+                                                 foreach=True)
+        self.n_updates = 0
+        self._joint: torch.Tensor | None = None
+
+    def _make_agents(self) -> nn.Module:
+        raise NotImplementedError
+
+    def _wrong_agent(self, agent: str) -> str:
+        return f"{type(self).__name__} needs config.agent={self.agent!r}, got {agent!r}"
+
+    def _masked(self, q: torch.Tensor, allowed: torch.Tensor | None = None) -> torch.Tensor:
+        """``q (..., N, K)`` with unavailable (padded) levels, and those outside ``allowed``
+        when given, at -inf, for max/argmax."""
+        return masked_q(q, self.avail_actions, allowed)
+
+    # ------------------------------------------------------------------ joint tables
+    def joint_actions(self) -> torch.Tensor:
+        """All ``K**N`` joint actions ``(J, N)`` (guarded by ``config.max_joint_actions``)."""
+        if self._joint is None:
+            self._joint = losses.joint_actions(self.n_agents, self.n_actions,
+                                               max_joint=self.config.max_joint_actions)
+        return self._joint
+
+    def joint_valid(self) -> torch.Tensor:
+        """``(J,)`` bool: joint actions made of available levels only."""
+        joint = self.joint_actions()
+        return self.avail_actions[torch.arange(self.n_agents), joint].all(dim=1)
+
+    def _mix_all(self, q: torch.Tensor, state: torch.Tensor, *, target: bool = False,
+                 central: bool = False) -> torch.Tensor:
+        """Mix every joint action: ``q (B, N, K), state (B, S) -> (B, J)``."""
+        return mix_all(self.target_mixer if target else self.mixer, q, state,
+                       joint=self.joint_actions(), avail_actions=self.avail_actions,
+                       central=central)
+
+    # ------------------------------------------------------------------ training
+    def _step(self, loss: torch.Tensor, metrics: dict[str, torch.Tensor]) -> dict[str, float]:
+        """The optimiser step on ``loss`` (grad-norm clip), the target update, and the
+        metrics as floats: ``loss``, the four TD metrics, ``grad_norm``, then the rest."""
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.config.grad_clip_norm)
+        self.optimizer.step()
+        self.n_updates += 1
+        self._update_targets()
+        first = ("td_loss", "q_tot_mean", "target_mean", "td_abs_mean")
+        out = {"loss": float(loss.detach()), **{k: float(metrics[k]) for k in first},
+               "grad_norm": float(grad_norm)}
+        out.update({k: float(v.detach()) for k, v in metrics.items() if k not in first})
+        return out
+
+    @torch.no_grad()
+    def _update_targets(self) -> None:
+        tau = self.config.target_tau
+        pairs = ((self.agents, self.target_agents), (self.mixer, self.target_mixer))
+        if tau is not None:
+            for online, target in pairs:
+                for p, tp in zip(online.parameters(), target.parameters(), strict=True):
+                    tp.mul_(1.0 - tau).add_(p, alpha=tau)
+        elif self.n_updates % self.config.target_update_interval == 0:
+            self.hard_update_targets()
+
+    @torch.no_grad()
+    def hard_update_targets(self) -> None:
+        """Copy the online agents and mixer into the targets."""
+        self.target_agents.load_state_dict(self.agents.state_dict())
+        self.target_mixer.load_state_dict(self.mixer.state_dict())
+
+    # ------------------------------------------------------------------ persistence
+    _checked_config: tuple[str, ...] = ("mixer",)
+    """Config fields a checkpoint must share with the learner that loads it."""
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue training (tensors, state dicts and plain values)."""
+        return {
+            "format": _FORMAT,
+            "dims": {"n_agents": self.n_agents, "n_actions": self.n_actions,
+                     "state_dim": self.state_dim},
+            "seed": self.seed,
+            "config": config_to_dict(self.config),
+            "agents": self.agents.state_dict(),
+            "mixer": self.mixer.state_dict(),
+            "target_agents": self.target_agents.state_dict(),
+            "target_mixer": self.target_mixer.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "n_updates": self.n_updates,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` output; dims and the ``_checked_config`` fields must
+        match this learner."""
+        if state.get("format") != _FORMAT:
+            raise ValueError(f"unsupported learner checkpoint format {state.get('format')!r}")
+        dims = {"n_agents": self.n_agents, "n_actions": self.n_actions, "state_dim": self.state_dim}
+        if state["dims"] != dims:
+            raise ValueError(f"checkpoint dims {state['dims']} differ from this learner's {dims}")
+        for key in self._checked_config:
+            saved = state["config"].get(key)
+            if saved != getattr(self.config, key):
+                raise ValueError(f"checkpoint {key} {saved!r} differs from "
+                                 f"{getattr(self.config, key)!r}")
+        self.agents.load_state_dict(state["agents"])
+        self.mixer.load_state_dict(state["mixer"])
+        self.target_agents.load_state_dict(state["target_agents"])
+        self.target_mixer.load_state_dict(state["target_mixer"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.n_updates = int(state["n_updates"])
+
+    def save(self, path: str | Path) -> None:
+        """``torch.save`` of :meth:`state_dict` (tensors and plain values only), atomically."""
+        save_torch(self.state_dict(), path)
+
+
+class Learner(LearnerBase):
     """Agents, mixer and their targets, trained by :meth:`update`.
 
     Args:
@@ -238,45 +426,13 @@ class Learner:
         torch.Size([1, 2])
     """
 
+    agent = "mlp"
+
     def __init__(self, *, n_agents: int, n_actions: int, state_dim: int,
                  config: LearnerConfig, seed: int = 0):
-        if config.agent != "mlp":
-            raise ValueError(f"Learner holds feed-forward agents; agent={config.agent!r} needs "
-                             "vdmadrl.marl.recurrent.make_learner")
-        self.n_agents, self.n_actions, self.state_dim = n_agents, n_actions, state_dim
-        self.config = config
-        self.seed = seed
-        self.mixer_cls = mixer_class(config.mixer)
-        avail = torch.ones(n_agents, n_actions, dtype=torch.bool)
-        if config.n_actions_per_agent is not None:
-            if len(config.n_actions_per_agent) != n_agents or max(config.n_actions_per_agent) > n_actions:
-                raise ValueError(f"n_actions_per_agent {config.n_actions_per_agent} must have "
-                                 f"{n_agents} entries, each <= n_actions={n_actions}")
-            for i, k in enumerate(config.n_actions_per_agent):
-                avail[i, k:] = False
-        self.avail_actions = avail
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            self.agents = AgentQNetworks(n_agents, state_dim, n_actions,
-                                         hidden=config.agent_hidden,
-                                         share_params=config.share_agent_params)
-            self.mixer = make_mixer(config.mixer, n_agents=n_agents, state_dim=state_dim,
-                                    n_actions=n_actions, **config.mixer_kwargs)
-        self.target_agents = copy.deepcopy(self.agents)
-        self.target_mixer = copy.deepcopy(self.mixer)
+        super().__init__(n_agents=n_agents, n_actions=n_actions, state_dim=state_dim,
+                         config=config, seed=seed)
         self.nets = LearnerNets(self.agents, self.mixer, self.target_agents, self.target_mixer)
-        for p in (*self.target_agents.parameters(), *self.target_mixer.parameters()):
-            p.requires_grad_(False)
-        self.params = [*self.agents.parameters(), *self.mixer.parameters()]
-        if config.optimizer == "adam":
-            self.optimizer: torch.optim.Optimizer = torch.optim.Adam(
-                self.params, lr=config.lr, eps=config.adam_eps, foreach=True)
-        else:
-            self.optimizer = torch.optim.RMSprop(self.params, lr=config.lr,
-                                                 alpha=config.rmsprop_alpha, eps=config.rmsprop_eps,
-                                                 foreach=True)
-        self.n_updates = 0
-        self._joint: torch.Tensor | None = None
         self.behaviour: AgentQNetworks | None = None
         self.behaviour_optimizer: torch.optim.Optimizer | None = None
         if config.bcq_threshold is not None:  # after the Q nets: their init is unchanged
@@ -288,12 +444,16 @@ class Learner:
             self.behaviour_optimizer = torch.optim.Adam(self.behaviour.parameters(), lr=config.lr,
                                                         eps=config.adam_eps, foreach=True)
 
-    # ------------------------------------------------------------------ acting
-    def _masked(self, q: torch.Tensor, allowed: torch.Tensor | None = None) -> torch.Tensor:
-        """``q (B, N, K)`` with unavailable (padded) levels, and those outside ``allowed
-        (B, N, K)`` when given, at -inf, for max/argmax."""
-        return masked_q(q, self.avail_actions, allowed)
+    def _make_agents(self) -> nn.Module:
+        c = self.config
+        return AgentQNetworks(self.n_agents, self.state_dim, self.n_actions,
+                              hidden=c.agent_hidden, share_params=c.share_agent_params)
 
+    def _wrong_agent(self, agent: str) -> str:
+        return (f"Learner holds feed-forward agents; agent={agent!r} needs "
+                "vdmadrl.marl.recurrent.make_learner")
+
+    # ------------------------------------------------------------------ acting
     def behaviour_logits(self, state: torch.Tensor, last_actions: torch.Tensor) -> torch.Tensor:
         """Behaviour model's logits ``(B, S), (B, N) -> (B, N, K)``, padded levels at -inf
         (``log_softmax`` of them is ``log pi_b(u_i | s)``)."""
@@ -323,25 +483,6 @@ class Learner:
         return self._masked(q, self.support(state, last_actions)).argmax(dim=-1)
 
     # ------------------------------------------------------------------ joint tables
-    def joint_actions(self) -> torch.Tensor:
-        """All ``K**N`` joint actions ``(J, N)`` (guarded by ``config.max_joint_actions``)."""
-        if self._joint is None:
-            self._joint = losses.joint_actions(self.n_agents, self.n_actions,
-                                               max_joint=self.config.max_joint_actions)
-        return self._joint
-
-    def joint_valid(self) -> torch.Tensor:
-        """``(J,)`` bool: joint actions made of available levels only."""
-        joint = self.joint_actions()
-        return self.avail_actions[torch.arange(self.n_agents), joint].all(dim=1)
-
-    def _mix_all(self, q: torch.Tensor, state: torch.Tensor, *, target: bool = False,
-                 central: bool = False) -> torch.Tensor:
-        """Mix every joint action: ``q (B, N, K), state (B, S) -> (B, J)``."""
-        return mix_all(self.target_mixer if target else self.mixer, q, state,
-                       joint=self.joint_actions(), avail_actions=self.avail_actions,
-                       central=central)
-
     @torch.no_grad()
     def joint_q_values(self, state: torch.Tensor, last_actions: torch.Tensor, *,
                        central: bool = False) -> torch.Tensor:
@@ -386,20 +527,10 @@ class Learner:
         loss, metrics = td_loss(self.nets, batch, config=self.config, mixer_cls=self.mixer_cls,
                                 avail_actions=self.avail_actions, allowed=allowed_next,
                                 joint=self.joint_actions() if self.config.cql_alpha > 0 else None)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.config.grad_clip_norm)
-        self.optimizer.step()
-        self.n_updates += 1
-        self._update_targets()
+        out = self._step(loss, metrics)
         if self.behaviour is not None:
-            metrics.update(self._update_behaviour(s, la, a, mask, allowed_next))
-
-        out = {"loss": float(loss.detach()), "td_loss": float(metrics.pop("td_loss")),
-               "q_tot_mean": float(metrics.pop("q_tot_mean")),
-               "target_mean": float(metrics.pop("target_mean")),
-               "td_abs_mean": float(metrics.pop("td_abs_mean")), "grad_norm": float(grad_norm)}
-        out.update({k: float(v.detach()) for k, v in metrics.items()})
+            out.update({k: float(v.detach()) for k, v in
+                        self._update_behaviour(s, la, a, mask, allowed_next).items()})
         return out
 
     def _update_behaviour(self, s: torch.Tensor, la: torch.Tensor, a: torch.Tensor,
@@ -416,69 +547,23 @@ class Learner:
         frac = allowed_next.sum(dim=(1, 2)).to(s.dtype) / self.avail_actions.sum()
         return {"bcq_loss": bc_loss, "bcq_support": losses.masked_mean(frac, mask)}
 
-    @torch.no_grad()
-    def _update_targets(self) -> None:
-        tau = self.config.target_tau
-        pairs = ((self.agents, self.target_agents), (self.mixer, self.target_mixer))
-        if tau is not None:
-            for online, target in pairs:
-                for p, tp in zip(online.parameters(), target.parameters(), strict=True):
-                    tp.mul_(1.0 - tau).add_(p, alpha=tau)
-        elif self.n_updates % self.config.target_update_interval == 0:
-            self.hard_update_targets()
-
-    @torch.no_grad()
-    def hard_update_targets(self) -> None:
-        """Copy the online agents and mixer into the targets."""
-        self.target_agents.load_state_dict(self.agents.state_dict())
-        self.target_mixer.load_state_dict(self.mixer.state_dict())
-
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue training (tensors, state dicts and plain values)."""
-        return {
-            "format": _FORMAT,
-            "dims": {"n_agents": self.n_agents, "n_actions": self.n_actions,
-                     "state_dim": self.state_dim},
-            "seed": self.seed,
-            "config": config_to_dict(self.config),
-            "agents": self.agents.state_dict(),
-            "mixer": self.mixer.state_dict(),
-            "target_agents": self.target_agents.state_dict(),
-            "target_mixer": self.target_mixer.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "n_updates": self.n_updates,
-            **({} if self.behaviour is None else {
-                "behaviour": self.behaviour.state_dict(),
-                "behaviour_optimizer": self.behaviour_optimizer.state_dict()}),
-        }
+        """Everything needed to continue training (tensors, state dicts and plain values),
+        the behaviour model's too with BCQ."""
+        return {**super().state_dict(), **({} if self.behaviour is None else {
+            "behaviour": self.behaviour.state_dict(),
+            "behaviour_optimizer": self.behaviour_optimizer.state_dict()})}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict` output; dims and mixer must match this learner."""
-        if state.get("format") != _FORMAT:
-            raise ValueError(f"unsupported learner checkpoint format {state.get('format')!r}")
-        dims = {"n_agents": self.n_agents, "n_actions": self.n_actions, "state_dim": self.state_dim}
-        if state["dims"] != dims:
-            raise ValueError(f"checkpoint dims {state['dims']} differ from this learner's {dims}")
-        if state["config"]["mixer"] != self.config.mixer:
-            raise ValueError(f"checkpoint mixer {state['config']['mixer']!r} differs from "
-                             f"{self.config.mixer!r}")
         if (self.behaviour is None) != ("behaviour" not in state):
             raise ValueError("checkpoint and learner differ in having a BCQ behaviour model "
                              "(LearnerConfig.bcq_threshold)")
-        self.agents.load_state_dict(state["agents"])
-        self.mixer.load_state_dict(state["mixer"])
-        self.target_agents.load_state_dict(state["target_agents"])
-        self.target_mixer.load_state_dict(state["target_mixer"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        super().load_state_dict(state)
         if self.behaviour is not None:
             self.behaviour.load_state_dict(state["behaviour"])
             self.behaviour_optimizer.load_state_dict(state["behaviour_optimizer"])
-        self.n_updates = int(state["n_updates"])
-
-    def save(self, path: str | Path) -> None:
-        """``torch.save`` of :meth:`state_dict` (tensors and plain values only), atomically."""
-        save_torch(self.state_dict(), path)
 
     @classmethod
     def load(cls, path: str | Path) -> Learner:

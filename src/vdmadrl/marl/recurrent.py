@@ -34,19 +34,16 @@ Selecting by ``config.agent`` (one place): :func:`learner_class`, :func:`make_le
 
 from __future__ import annotations
 
-import copy
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
-from vdmadrl.io import damaged, load_torch, save_torch
-from vdmadrl.marl import losses
-from vdmadrl.marl.buffer import ReplayBuffer, TransitionSet
-from vdmadrl.marl.config import LearnerConfig, config_from_dict, config_to_dict
-from vdmadrl.marl.learner import Learner
-from vdmadrl.marl.mixers import make_mixer, mixer_class
+from vdmadrl.io import damaged, load_torch
+from vdmadrl.marl.buffer import ReplayBuffer, TransitionBatch, TransitionSet
+from vdmadrl.marl.config import LearnerConfig, config_from_dict
+from vdmadrl.marl.learner import Learner, LearnerBase, mixing_loss
 from vdmadrl.marl.networks import GroupedLinear, one_hot_actions
 from vdmadrl.marl.sequences import SequenceBatch, SequenceBuffer, SequenceSet
 
@@ -226,7 +223,7 @@ class RecurrentAgentQNetworks(nn.Module):
         return back(q), back(hs)
 
 
-class RecurrentLearner:
+class RecurrentLearner(LearnerBase):
     """GRU agents, mixer and their targets, trained by :meth:`update` on chunks of episodes.
 
     Same constructor, attributes and methods as :class:`~vdmadrl.marl.learner.Learner`;
@@ -243,49 +240,15 @@ class RecurrentLearner:
         ((1, 2), (1, 2, 8))
     """
 
-    def __init__(self, *, n_agents: int, n_actions: int, state_dim: int,
-                 config: LearnerConfig, seed: int = 0):
-        if config.agent != "gru":
-            raise ValueError(f"RecurrentLearner needs config.agent='gru', got {config.agent!r}")
-        self.n_agents, self.n_actions, self.state_dim = n_agents, n_actions, state_dim
-        self.config = config
-        self.seed = seed
-        self.mixer_cls = mixer_class(config.mixer)
-        avail = torch.ones(n_agents, n_actions, dtype=torch.bool)
-        if config.n_actions_per_agent is not None:
-            if len(config.n_actions_per_agent) != n_agents or max(config.n_actions_per_agent) > n_actions:
-                raise ValueError(f"n_actions_per_agent {config.n_actions_per_agent} must have "
-                                 f"{n_agents} entries, each <= n_actions={n_actions}")
-            for i, k in enumerate(config.n_actions_per_agent):
-                avail[i, k:] = False
-        self.avail_actions = avail
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            self.agents = RecurrentAgentQNetworks(n_agents, state_dim, n_actions,
-                                                  hidden=config.rnn_hidden,
-                                                  share_params=config.share_agent_params)
-            self.mixer = make_mixer(config.mixer, n_agents=n_agents, state_dim=state_dim,
-                                    n_actions=n_actions, **config.mixer_kwargs)
-        self.target_agents = copy.deepcopy(self.agents)
-        self.target_mixer = copy.deepcopy(self.mixer)
-        for p in (*self.target_agents.parameters(), *self.target_mixer.parameters()):
-            p.requires_grad_(False)
-        self.params = [*self.agents.parameters(), *self.mixer.parameters()]
-        if config.optimizer == "adam":
-            self.optimizer: torch.optim.Optimizer = torch.optim.Adam(
-                self.params, lr=config.lr, eps=config.adam_eps, foreach=True)
-        else:
-            self.optimizer = torch.optim.RMSprop(self.params, lr=config.lr,
-                                                 alpha=config.rmsprop_alpha, eps=config.rmsprop_eps,
-                                                 foreach=True)
-        self.n_updates = 0
-        self._joint: torch.Tensor | None = None
+    agent = "gru"
+    _checked_config = ("mixer", "agent", "rnn_hidden")
+
+    def _make_agents(self) -> nn.Module:
+        c = self.config
+        return RecurrentAgentQNetworks(self.n_agents, self.state_dim, self.n_actions,
+                                       hidden=c.rnn_hidden, share_params=c.share_agent_params)
 
     # ------------------------------------------------------------------ acting
-    def _masked(self, q: torch.Tensor) -> torch.Tensor:
-        """``q (..., N, K)`` with unavailable (padded) levels at -inf, for max/argmax."""
-        return q.masked_fill(~self.avail_actions, float("-inf"))
-
     def initial_hidden(self, batch_size: int) -> torch.Tensor:
         """Zeros ``(B, N, H)``: the hidden state at an episode's start."""
         return self.agents.initial_hidden(batch_size)
@@ -313,34 +276,6 @@ class RecurrentLearner:
         return self.greedy_step(state, last_actions, self._hidden(hidden, state.shape[0]))[0]
 
     # ------------------------------------------------------------------ joint tables
-    def joint_actions(self) -> torch.Tensor:
-        """All ``K**N`` joint actions ``(J, N)`` (guarded by ``config.max_joint_actions``)."""
-        if self._joint is None:
-            self._joint = losses.joint_actions(self.n_agents, self.n_actions,
-                                               max_joint=self.config.max_joint_actions)
-        return self._joint
-
-    def joint_valid(self) -> torch.Tensor:
-        """``(J,)`` bool: joint actions made of available levels only."""
-        return self.avail_actions[torch.arange(self.n_agents), self.joint_actions()].all(dim=1)
-
-    def _mix_all(self, q: torch.Tensor, state: torch.Tensor, *, target: bool = False,
-                 central: bool = False) -> torch.Tensor:
-        """Mix every joint action: ``q (M, N, K), state (M, S) -> (M, J)``."""
-        joint = self.joint_actions()
-        b, j = q.shape[0], joint.shape[0]
-        idx = joint.unsqueeze(0).expand(b, j, self.n_agents)
-        chosen = q.gather(2, idx.transpose(1, 2)).transpose(1, 2)  # (M, J, N)
-        s_rep = state.unsqueeze(1).expand(b, j, self.state_dim).reshape(b * j, self.state_dim)
-        mixer = self.target_mixer if target else self.mixer
-        if central:
-            return mixer.central_mix(chosen.reshape(b * j, self.n_agents), s_rep).view(b, j)
-        max_q = self._masked(q).max(dim=-1).values.detach()
-        max_rep = max_q.unsqueeze(1).expand(b, j, self.n_agents).reshape(b * j, self.n_agents)
-        out = mixer(chosen.reshape(b * j, self.n_agents), s_rep,
-                    actions=idx.reshape(b * j, self.n_agents), max_agent_qs=max_rep)
-        return out.view(b, j)
-
     @torch.no_grad()
     def joint_q_values(self, state: torch.Tensor, last_actions: torch.Tensor,
                        hidden: torch.Tensor | None = None, *,
@@ -383,7 +318,6 @@ class RecurrentLearner:
         The terms of :meth:`Learner.update`, each a masked mean over the trained steps.
         """
         self._check_batch(batch)
-        cfg, cls = self.config, self.mixer_cls
         b, n_steps = batch.state.shape[:2]
         m = b * n_steps
 
@@ -392,136 +326,25 @@ class RecurrentLearner:
 
         q_seq, h_seq = self.agents.unroll(batch.state, batch.last_actions,
                                           detach_after=batch.burn_in)     # (B, L, N, K/H)
-        s, a, la, s2 = (flat(batch.state), flat(batch.actions), flat(batch.last_actions),
-                        flat(batch.next_state))
-        mask = flat(batch.mask)
-        q = flat(q_seq)                                                   # (M, N, K)
-        chosen = q.gather(2, a.unsqueeze(2)).squeeze(2)                   # (M, N)
-        max_now, greedy_now = self._masked(q.detach()).max(dim=-1)
-
+        steps = TransitionBatch(state=flat(batch.state), actions=flat(batch.actions),
+                                last_actions=flat(batch.last_actions), reward=flat(batch.reward),
+                                next_state=flat(batch.next_state),
+                                terminated=flat(batch.terminated), truncated=flat(batch.truncated),
+                                mask=flat(batch.mask))
         with torch.no_grad():
             _, h_target = self.target_agents.unroll(batch.state, batch.last_actions)
             # agents' values at s_{t+1}: one more step on (s_{t+1}, u_t) from the state after t
-            q2_target = self.target_agents(s2, a, flat(h_target))[0]
-            q2_select = self.agents(s2, a, flat(h_seq).detach())[0] if cfg.double_q else q2_target
-            greedy_next = self._masked(q2_select).argmax(dim=-1)
-            if cls.has_central_q:
-                next_value = self.target_mixer.central_q(s2, a, greedy_next)
-            else:
-                chosen2 = q2_target.gather(2, greedy_next.unsqueeze(2)).squeeze(2)
-                max2 = self._masked(q2_target).max(dim=-1).values
-                next_value = self.target_mixer(chosen2, s2, actions=greedy_next, max_agent_qs=max2)
-            y = losses.td_target(flat(batch.reward), next_value, flat(batch.terminated), cfg.gamma)
-
-        q_tot = self.mixer(chosen, s, actions=a, max_agent_qs=max_now)
-        metrics: dict[str, torch.Tensor] = {}
-        if cls.has_central_q:
-            central_qs = self.mixer.central_agent_qs(s, la)
-            q_star = self.mixer.central_mix(central_qs.gather(2, a.unsqueeze(2)).squeeze(2), s)
-            with torch.no_grad():
-                central_greedy = self.target_mixer.central_q(s, la, greedy_now)
-            w = cls.weighting(q_tot, y, is_greedy=(a == greedy_now).all(dim=1),
-                              central_target_greedy=central_greedy, alpha=cfg.wqmix_alpha)
-            td = losses.td_loss(q_tot, y, weights=w, mask=mask)
-            central_loss = losses.td_loss(q_star, y, mask=mask)
-            loss = td + central_loss
-            metrics.update(central_loss=central_loss, weight_mean=losses.masked_mean(w, mask))
-        else:
-            td = losses.td_loss(q_tot, y, mask=mask)
-            loss = td
-        if cls.has_state_value:
-            with torch.no_grad():
-                q_jt_greedy = self.mixer(max_now, s, actions=greedy_now)
-            l_opt, l_nopt = losses.qtran_penalties(
-                sum_max_q=self._masked(q).max(dim=-1).values.sum(dim=1),
-                q_jt_greedy=q_jt_greedy, v_jt=self.mixer.state_value(s),
-                sum_chosen_q=chosen.sum(dim=1), q_jt_chosen=q_tot, mask=mask)
-            loss = loss + cfg.qtran_opt_weight * l_opt + cfg.qtran_nopt_weight * l_nopt
-            metrics.update(opt_loss=l_opt, nopt_loss=l_nopt)
-        if cfg.cql_alpha > 0:
-            valid = self.joint_valid()
-            penalty = losses.joint_cql_penalty(self._mix_all(q, s), q_tot, valid=valid, mask=mask)
-            if cls.has_central_q:
-                penalty = penalty + losses.joint_cql_penalty(
-                    self._mix_all(central_qs, s, central=True), q_star, valid=valid, mask=mask)
-            loss = loss + cfg.cql_alpha * penalty
-            metrics["cql_penalty"] = penalty
-        metrics.update(td_loss=td, q_tot_mean=losses.masked_mean(q_tot.detach(), mask),
-                       target_mean=losses.masked_mean(y, mask),
-                       td_abs_mean=losses.masked_mean((q_tot.detach() - y).abs(), mask))
-        return loss, metrics
+            q2_target = self.target_agents(steps.next_state, steps.actions, flat(h_target))[0]
+            q2_select = (self.agents(steps.next_state, steps.actions, flat(h_seq).detach())[0]
+                         if self.config.double_q else q2_target)
+        return mixing_loss(self.mixer, self.target_mixer, steps, flat(q_seq), q2_target,
+                           q2_select, config=self.config, mixer_cls=self.mixer_cls,
+                           avail_actions=self.avail_actions,
+                           joint=self.joint_actions() if self.config.cql_alpha > 0 else None)
 
     def update(self, batch: SequenceBatch) -> dict[str, float]:
         """One gradient step on ``batch``; the metrics of :meth:`Learner.update`."""
-        loss, metrics = self.loss(batch)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.config.grad_clip_norm)
-        self.optimizer.step()
-        self.n_updates += 1
-        self._update_targets()
-        first = ("td_loss", "q_tot_mean", "target_mean", "td_abs_mean")
-        out = {"loss": float(loss.detach()), **{k: float(metrics[k].detach()) for k in first},
-               "grad_norm": float(grad_norm)}
-        out.update({k: float(v.detach()) for k, v in metrics.items() if k not in first})
-        return out
-
-    @torch.no_grad()
-    def _update_targets(self) -> None:
-        tau = self.config.target_tau
-        if tau is not None:
-            for online, target in ((self.agents, self.target_agents),
-                                   (self.mixer, self.target_mixer)):
-                for p, tp in zip(online.parameters(), target.parameters(), strict=True):
-                    tp.mul_(1.0 - tau).add_(p, alpha=tau)
-        elif self.n_updates % self.config.target_update_interval == 0:
-            self.hard_update_targets()
-
-    @torch.no_grad()
-    def hard_update_targets(self) -> None:
-        """Copy the online agents and mixer into the targets."""
-        self.target_agents.load_state_dict(self.agents.state_dict())
-        self.target_mixer.load_state_dict(self.mixer.state_dict())
-
-    # ------------------------------------------------------------------ persistence
-    def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue training (the keys of :meth:`Learner.state_dict`)."""
-        return {
-            "format": _FORMAT,
-            "dims": {"n_agents": self.n_agents, "n_actions": self.n_actions,
-                     "state_dim": self.state_dim},
-            "seed": self.seed,
-            "config": config_to_dict(self.config),
-            "agents": self.agents.state_dict(),
-            "mixer": self.mixer.state_dict(),
-            "target_agents": self.target_agents.state_dict(),
-            "target_mixer": self.target_mixer.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "n_updates": self.n_updates,
-        }
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict` output; dims, mixer and agent must match this learner."""
-        if state.get("format") != _FORMAT:
-            raise ValueError(f"unsupported learner checkpoint format {state.get('format')!r}")
-        dims = {"n_agents": self.n_agents, "n_actions": self.n_actions, "state_dim": self.state_dim}
-        if state["dims"] != dims:
-            raise ValueError(f"checkpoint dims {state['dims']} differ from this learner's {dims}")
-        for key in ("mixer", "agent", "rnn_hidden"):
-            saved = state["config"].get(key)
-            if saved != getattr(self.config, key):
-                raise ValueError(f"checkpoint {key} {saved!r} differs from "
-                                 f"{getattr(self.config, key)!r}")
-        self.agents.load_state_dict(state["agents"])
-        self.mixer.load_state_dict(state["mixer"])
-        self.target_agents.load_state_dict(state["target_agents"])
-        self.target_mixer.load_state_dict(state["target_mixer"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.n_updates = int(state["n_updates"])
-
-    def save(self, path: str | Path) -> None:
-        """``torch.save`` of :meth:`state_dict`, atomically."""
-        save_torch(self.state_dict(), path)
+        return self._step(*self.loss(batch))
 
     @classmethod
     def load(cls, path: str | Path) -> RecurrentLearner:

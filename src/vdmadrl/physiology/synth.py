@@ -113,7 +113,8 @@ PRESETS: dict[str, SynthPreset] = {
 }
 """``smoke``: 12 short cases (75-120 min, each long enough for preprocessing's 1 h minimum)
 for tests and ``make demo``; ``quick``: 60 cases of VitalDB's length mix; ``paper``: 1,000
-(about the paper's 550 General / 459 Thoracic after selection)."""
+(preprocessing keeps about 90 % of General and 95 % of Thoracic cases; `reproduce --preset
+paper` sizes its cohorts per department instead, ``vdmadrl.config.PAPER_CASES``)."""
 
 
 # --------------------------------------------------------------------------------------
