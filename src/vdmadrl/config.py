@@ -260,6 +260,10 @@ ROBUST_VARIANTS: dict[str, dict[str, Any]] = {
     "mixed": {"set": ["env.source=mixed"], "modes": ["online"]},
     "cql": {"set": ["learner.cql_alpha=1.0"], "modes": ["offline"]},
     "bcq": {"set": ["learner.bcq_threshold=0.3"], "modes": ["offline"]},
+    # BCQ whose behaviour model sees the state alone (bcq is trapped at level 0 by one that
+    # sees the previous level; docs/robust)
+    "bcq_state": {"set": ["learner.bcq_threshold=0.3", "learner.bcq_last_action=false"],
+                  "modes": ["offline"]},
     "sigma10": {"set": ["env.reward_sigma=10.0"]},
     "action_penalty": {"set": ["env.action_change_penalty=0.02"]},
     "levels7": {"set": ["env.n_levels=7"]},

@@ -159,6 +159,36 @@ def test_behaviour_model_learns_a_known_action_distribution():
     assert allowed[:, 1].tolist() == [[False, True, False]] * 2
 
 
+def test_a_state_only_behaviour_model_escapes_the_holding_habit():
+    """The trap of docs/robust: a clinician who always holds the last level (recorded level =
+    previous level, the previous level uniform over 0, 1, 2, one constant state). A behaviour
+    model that sees the previous level learns pi_b(u | s, u_prev) = 1[u = u_prev], so with
+    tau 0.3 only the previous level is allowed (after a level-0 start: level 0 forever). With
+    bcq_last_action=False it sees the state alone; the cross-entropy minimiser is then the
+    marginal frequency, 1/3 per level, every ratio is 1 and all levels are allowed, whatever
+    the previous level."""
+    n = 60
+    prev = np.repeat([0, 1, 2], n // 3)
+    acts = np.stack([prev, prev], axis=1)
+    batch = TransitionBatch.from_numpy(
+        state=np.zeros((n, 1)), actions=acts, last_actions=acts, reward=np.zeros(n),
+        next_state=np.zeros((n, 1)), terminated=np.zeros(n, bool), truncated=np.zeros(n, bool))
+    s, la = torch.zeros(3, 1), torch.tensor([[0, 0], [1, 1], [2, 2]])
+    for last_action, expect in ((True, torch.eye(3, dtype=torch.bool)),
+                                (False, torch.ones(3, 3, dtype=torch.bool))):
+        lr = Learner(n_agents=2, n_actions=3, state_dim=1, seed=0,
+                     config=small("vdn", lr=1e-2, bcq_threshold=0.3, bcq_hidden=(16,),
+                                  bcq_last_action=last_action))
+        for _ in range(300):
+            lr.update(batch)
+        allowed = lr.support(s, la)
+        assert torch.equal(allowed[:, 0], expect) and torch.equal(allowed[:, 1], expect)
+        with torch.no_grad():
+            p = torch.softmax(lr.behaviour_logits(s, la), dim=-1)[:, 0]
+        if not last_action:
+            np.testing.assert_allclose(p.numpy(), np.full((3, 3), 1 / 3), atol=0.02)
+
+
 def test_save_load_round_trip_keeps_the_behaviour_model(tmp_path):
     cfg = small("qmix", bcq_threshold=0.3)
     lr = Learner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seed=2)

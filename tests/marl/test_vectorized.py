@@ -137,8 +137,8 @@ def test_learner_round_trip_through_the_stack(tmp_path):
         other.load_run(0, Learner.load(tmp_path / "m.pt").state_dict())
 
 
-@pytest.mark.parametrize("mixer", mixer_keys())
-def test_stacked_bcq_pair_matches_each_run_alone(mixer, clinician_set):
+@pytest.mark.parametrize("mixer,last_action", [(m, True) for m in mixer_keys()] + [("qmix", False)])
+def test_stacked_bcq_pair_matches_each_run_alone(mixer, last_action, clinician_set):
     """BCQ (tau = 0.8, so the support filters levels: bcq_support < 1; grad_clip_norm 1, so
     the behaviour model's clip acts) stacked: 60 updates of two seeds, run 1 sitting the
     first 5 out and every 4th batch masked, equal each seed's
@@ -146,7 +146,8 @@ def test_stacked_bcq_pair_matches_each_run_alone(mixer, clinician_set):
     the behaviour model's Adam state, and the filtered greedy actions; the stacked run
     round-trips through Learner.save / load_run."""
     ts, _ = clinician_set
-    cfg = small(mixer, bcq_threshold=0.8, bcq_hidden=(16,), grad_clip_norm=1.0)
+    cfg = small(mixer, bcq_threshold=0.8, bcq_hidden=(16,), grad_clip_norm=1.0,
+                bcq_last_action=last_action)
     seeds = (3, 4)
     alone = [Learner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seed=s) for s in seeds]
     stacked = StackedLearner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=seeds)

@@ -113,6 +113,11 @@ class LearnerConfig:
     None: no behaviour model, the paper's learner (0 trains one but filters nothing)."""
     bcq_hidden: tuple[int, ...] = (64,)
     """Hidden widths of each agent's behaviour model (ReLU; used when bcq_threshold is set)."""
+    bcq_last_action: bool = True
+    """True: the behaviour model sees the agent's previous level, as the Q agents do. False:
+    the state alone (its previous-level input is always "none"), so that its support at a
+    state does not depend on the level just given (a clinician's habit of holding the last
+    rate, which after a level-0 start allows only level 0; docs/robust)."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.gamma <= 1.0:

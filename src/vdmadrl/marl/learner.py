@@ -456,9 +456,12 @@ class Learner(LearnerBase):
     # ------------------------------------------------------------------ acting
     def behaviour_logits(self, state: torch.Tensor, last_actions: torch.Tensor) -> torch.Tensor:
         """Behaviour model's logits ``(B, S), (B, N) -> (B, N, K)``, padded levels at -inf
-        (``log_softmax`` of them is ``log pi_b(u_i | s)``)."""
+        (``log_softmax`` of them is ``log pi_b(u_i | s)``); ``last_actions`` are ignored
+        (taken as none) unless ``config.bcq_last_action``."""
         if self.behaviour is None:
             raise ValueError("this learner has no behaviour model (LearnerConfig.bcq_threshold is None)")
+        if not self.config.bcq_last_action:  # the state alone
+            last_actions = torch.full_like(last_actions, -1)
         return self._masked(self.behaviour(state, last_actions))
 
     @torch.no_grad()

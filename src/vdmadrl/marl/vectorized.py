@@ -206,6 +206,8 @@ class StackedLearner:
                               last_actions: torch.Tensor) -> torch.Tensor:
         """One run's :meth:`Learner.behaviour_logits` ``(B, N, K)``."""
         assert self._behaviour is not None
+        if not self.config.bcq_last_action:  # the state alone, as Learner.behaviour_logits
+            last_actions = torch.full_like(last_actions, -1)
         logits = functional_call(self._behaviour, b_params, (state, last_actions), strict=False,
                                  tie_weights=False)
         return masked_q(logits, self.avail_actions)
