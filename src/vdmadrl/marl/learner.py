@@ -408,16 +408,9 @@ class LearnerBase:
 
 
 class Learner(LearnerBase):
-    """Agents, mixer and their targets, trained by :meth:`update`.
-
-    Args:
-        n_agents: N (2: propofol, remifentanil).
-        n_actions: K action levels per agent (the largest if they differ; see
-            ``config.n_actions_per_agent``).
-        state_dim: S.
-        config: the learner configuration.
-        seed: seeds the parameter initialisation (inside a forked torch RNG, so the global
-            torch RNG is left untouched); the update itself uses no randomness.
+    """Feed-forward agents, mixer and their targets, trained by :meth:`update` on
+    transitions (the constructor's arguments: :class:`LearnerBase`), and with BCQ the
+    behaviour model.
 
     Example:
         >>> from vdmadrl.marl.config import LearnerConfig
