@@ -67,6 +67,10 @@ def test_variants_expand_into_a_grid_with_their_modes():
     assert grid["dr"][0].env.source == "physiology" and grid["dr"][1] == ("online",)
     assert grid["ref"][1:] == (("offline",), "cql")
     assert resolve("smoke").variant_grid() == [("", resolve("smoke").train, ("online", "offline"), "")]
+    assert c.variant_departments("dr") == ("general", "thoracic")
+    one = resolve("smoke", settings=['variants={"g": {"departments": ["general"]}, "both": {}}'])
+    assert one.variant_departments("g") == ("general",)
+    assert one.variant_departments("both") == ("general", "thoracic")
 
 
 @pytest.mark.parametrize("variants, match", [
@@ -76,6 +80,8 @@ def test_variants_expand_into_a_grid_with_their_modes():
     ('{"a": {"set": "inputs.stack=2"}}', "list of PATH=VALUE"),
     ('{"a": {"modes": ["sideways"]}}', "unknown modes"),
     ('{"a": {"reference": "sac"}}', "reference must be"),
+    ('{"a": {"departments": ["cardiac"]}}', "'departments' must be"),
+    ('{"a": {"departments": []}}', "'departments' must be"),
 ])
 def test_bad_variants_are_errors_naming_the_variant(variants, match):
     from vdmadrl.config import resolve

@@ -135,3 +135,7 @@ def test_reproduce_stacks_the_replicates_of_each_mixer_and_mode(tmp_path):
                                                                      d, many)}
     assert sorted(evaluation["paper"].kwargs["run_dirs"]) == sorted(alone)
     assert set(evaluation["paper"].after) >= {s.name for s in many["paper"]}
+    # a variant restricted to the other department has no stages here
+    other = dataclasses.replace(plain, variants={**variants, "gru": {
+        **variants["gru"], "departments": ["thoracic"]}})
+    assert "gru" not in _train_stages(other, seed_plan(other), tmp_path, d)

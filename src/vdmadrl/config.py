@@ -63,7 +63,8 @@ class ReproduceConfig:
         variants: the ablation grid (the ``robust`` preset): variant name -> ``{"set":
             [...], "modes": [...]}``, ``set`` holding :func:`override` settings of ``train``
             (``"inputs.stack=4"``) and ``modes`` the modes it applies to (default: all of
-            ``modes``). Every variant trains the ``mixers x modes x seeds`` grid with the same
+            ``modes``), and ``departments`` those it runs in (default: all). Every variant
+            trains the ``mixers x modes x seeds`` grid with the same
             child seeds as the others (paired across variants) and is evaluated on the same
             patients. Empty (the default): one grid with ``train``, the paper's protocol.
         ope: also run the off-policy evaluation (FQE/WIS) of every run.
@@ -143,6 +144,10 @@ class ReproduceConfig:
             raise ValueError(f"seeds must be >= 0, got {self.seeds!r}")
         self.variant_grid()  # every variant's settings must apply
 
+    def variant_departments(self, name: str) -> tuple[str, ...]:
+        """The departments variant ``name`` runs in (its ``departments``, default all)."""
+        return tuple(self.variants.get(name, {}).get("departments", self.departments))
+
     def variant_grid(self) -> list[tuple[str, TrainConfig, tuple[str, ...], str]]:
         """``(name, train config, modes, reference)`` of every variant; ``[("", train, modes,
         "")]`` without variants (the plain grid). ``reference`` is a d3rlpy algorithm
@@ -154,9 +159,14 @@ class ReproduceConfig:
         for name, spec in self.variants.items():
             if not re.fullmatch(r"[a-z0-9_]+", name):
                 raise ValueError(f"variant name {name!r}: use lowercase letters, digits and _")
-            if not isinstance(spec, dict) or set(spec) - {"set", "modes", "reference"}:
+            if not isinstance(spec, dict) or set(spec) - {"set", "modes", "reference",
+                                                          "departments"}:
                 raise ValueError(f"variant {name!r}: expected {{'set': [...], 'modes': [...], "
-                                 f"'reference': ALGO}}, got {spec!r}")
+                                 f"'reference': ALGO, 'departments': [...]}}, got {spec!r}")
+            depts = spec.get("departments", self.departments)
+            if isinstance(depts, str) or not set(depts) <= set(self.departments) or not depts:
+                raise ValueError(f"variant {name!r}: 'departments' must be a non-empty list of "
+                                 f"{list(self.departments)}, got {depts!r}")
             reference = str(spec.get("reference", ""))
             if reference and reference not in ("dqn", "double_dqn", "cql"):
                 raise ValueError(f"variant {name!r}: reference must be dqn, double_dqn or cql, "

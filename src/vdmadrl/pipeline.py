@@ -327,6 +327,8 @@ def _train_stages(config, plan: SeedPlan, out: Path, d: _Department) -> dict[str
     variants are paired."""
     stages: dict[str, list[Stage]] = {}
     for variant, train, modes, reference in config.variant_grid():
+        if variant and d.name not in config.variant_departments(variant):
+            continue
         base = out / "runs" / d.name / variant if variant else out / "runs" / d.name
         tag = f"{d.name}-{variant}" if variant else d.name
         if reference:  # the d3rlpy reference: one offline run per replicate, no mixers
