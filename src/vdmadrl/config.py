@@ -274,6 +274,10 @@ ROBUST_VARIANTS: dict[str, dict[str, Any]] = {
     # sees the previous level; docs/robust)
     "bcq_state": {"set": ["learner.bcq_threshold=0.3", "learner.bcq_last_action=false"],
                   "modes": ["offline"]},
+    # ... and a permissive threshold (bcq_state still gives almost no drug: docs/robust)
+    "bcq_low": {"set": ["learner.bcq_threshold=0.05"], "modes": ["offline"]},
+    "bcq_state_low": {"set": ["learner.bcq_threshold=0.05", "learner.bcq_last_action=false"],
+                      "modes": ["offline"]},
     "sigma10": {"set": ["env.reward_sigma=10.0"]},
     "action_penalty": {"set": ["env.action_change_penalty=0.02"]},
     "levels7": {"set": ["env.n_levels=7"]},
