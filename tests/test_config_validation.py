@@ -71,6 +71,10 @@ def test_variants_expand_into_a_grid_with_their_modes():
     one = resolve("smoke", settings=['variants={"g": {"departments": ["general"]}, "both": {}}'])
     assert one.variant_departments("g") == ("general",)
     assert one.variant_departments("both") == ("general", "thoracic")
+    # a run of the other department alone skips the restricted variant, without an error
+    other = resolve("smoke", settings=['departments=["thoracic"]',
+                                       'variants={"g": {"departments": ["general"]}}'])
+    assert other.variant_departments("g") == ()
 
 
 @pytest.mark.parametrize("variants, match", [

@@ -145,8 +145,10 @@ class ReproduceConfig:
         self.variant_grid()  # every variant's settings must apply
 
     def variant_departments(self, name: str) -> tuple[str, ...]:
-        """The departments variant ``name`` runs in (its ``departments``, default all)."""
-        return tuple(self.variants.get(name, {}).get("departments", self.departments))
+        """The departments variant ``name`` runs in: those of the run (``departments``) that
+        the variant's own ``departments`` (default: all) name; none where they do not meet."""
+        own = self.variants.get(name, {}).get("departments", self.departments)
+        return tuple(d for d in self.departments if d in own)
 
     def variant_grid(self) -> list[tuple[str, TrainConfig, tuple[str, ...], str]]:
         """``(name, train config, modes, reference)`` of every variant; ``[("", train, modes,
@@ -163,10 +165,12 @@ class ReproduceConfig:
                                                           "departments"}:
                 raise ValueError(f"variant {name!r}: expected {{'set': [...], 'modes': [...], "
                                  f"'reference': ALGO, 'departments': [...]}}, got {spec!r}")
-            depts = spec.get("departments", self.departments)
-            if isinstance(depts, str) or not set(depts) <= set(self.departments) or not depts:
+            from vdmadrl.data.dataset import DEPARTMENTS
+
+            depts = spec.get("departments", DEPARTMENTS)
+            if isinstance(depts, str) or not set(depts) <= set(DEPARTMENTS) or not depts:
                 raise ValueError(f"variant {name!r}: 'departments' must be a non-empty list of "
-                                 f"{list(self.departments)}, got {depts!r}")
+                                 f"{list(DEPARTMENTS)}, got {depts!r}")
             reference = str(spec.get("reference", ""))
             if reference and reference not in ("dqn", "double_dqn", "cql"):
                 raise ValueError(f"variant {name!r}: reference must be dqn, double_dqn or cql, "
