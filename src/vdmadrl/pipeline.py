@@ -112,37 +112,78 @@ def simulator_stage(data: Path, out: Path, *, model: str, params: dict | None, n
     return {}
 
 
+ATTEMPT_FILE = ".attempt.json"
+"""In a training stage's run folder while the stage runs: the stage key it was started under."""
+
+
+def _start_or_resume(outs: Sequence[Path], attempt: str) -> dict:
+    """Prepare a training stage's run folders: resume them when an attempt under the same key
+    ``attempt`` was interrupted there (every folder carries its :data:`ATTEMPT_FILE`), else
+    remove them (a stale run of other settings or inputs) and mark the new attempt. Returns
+    the facts of a resumption (``{}`` for a fresh start): ``resumed_after_s``, the seconds
+    from the interrupted attempt's start to its last checkpoint (its work that counts)."""
+    from vdmadrl.io import read_json
+    from vdmadrl.marl.train import CHECKPOINT_FILE
+
+    if attempt and outs and all((o / ATTEMPT_FILE).exists() for o in outs):
+        marks = [read_json(o / ATTEMPT_FILE, what="training attempt") for o in outs]
+        if all(m.get("key") == attempt for m in marks):
+            ckpts = [(o / CHECKPOINT_FILE).stat().st_mtime for o in outs
+                     if (o / CHECKPOINT_FILE).exists()]
+            started = min(float(m.get("started", 0.0)) for m in marks)
+            log.info("resuming the interrupted runs %s from their checkpoints",
+                     ", ".join(o.name for o in outs))
+            return {"resumed_after_s": round(max(ckpts) - started, 1) if ckpts else 0.0}
+    for out in outs:
+        if out.exists():
+            shutil.rmtree(out)
+        if attempt:
+            out.mkdir(parents=True)
+            write_json(out / ATTEMPT_FILE, {"key": attempt, "started": time.time()})
+    return {}
+
+
+def _finish_attempt(outs: Sequence[Path]) -> None:
+    for out in outs:
+        (out / ATTEMPT_FILE).unlink(missing_ok=True)
+
+
 def train_stage(data: Path, sim_dir: Path, out: Path, *, mixer: str, mode: str, seed: int,
-                replicate: int, config, batch_cases: int, variant: str = "") -> dict:
-    """One training run (`vdmadrl train`) from scratch; a stale folder of other settings is
-    removed first."""
+                replicate: int, config, batch_cases: int, variant: str = "",
+                attempt: str = "") -> dict:
+    """One training run (`vdmadrl train`) from scratch, or resumed from its checkpoint when an
+    attempt under the same stage key ``attempt`` was interrupted (:func:`_start_or_resume`);
+    a stale folder of other settings is removed first."""
     from vdmadrl.commands import train_run
 
-    if out.exists():
-        shutil.rmtree(out)
+    resumed = _start_or_resume([out], attempt)
     res = train_run(data, sim_dir, out, mixer=mixer, mode=mode, seed=seed, config=config,
-                    batch_cases=batch_cases, replicate=replicate, variant=variant)
-    return {"n_updates": int(res.n_updates), "env_steps": int(res.env_steps), "out": str(out)}
+                    batch_cases=batch_cases, replicate=replicate, variant=variant,
+                    resume=bool(attempt))
+    _finish_attempt([out])
+    return {"n_updates": int(res.n_updates), "env_steps": int(res.env_steps), "out": str(out),
+            **resumed}
 
 
 def stacked_train_stage(data: Path, sim_dir: Path, outs: Sequence[Path], *, mixer: str,
                         mode: str, seeds: Sequence[int], replicates: Sequence[int], config,
-                        batch_cases: int, variant: str = "") -> dict:
+                        batch_cases: int, variant: str = "", attempt: str = "") -> dict:
     """The replicates of one mixer x mode trained as one stacked model (`reproduce`'s
-    ``stack_runs``; :func:`vdmadrl.commands.train_runs_stacked`), each from scratch in its
-    own folder; the facts are the runs' mean budget and each run's."""
+    ``stack_runs``; :func:`vdmadrl.commands.train_runs_stacked`), each in its own folder,
+    from scratch or resumed as :func:`train_stage`; the facts are the runs' mean budget and
+    each run's."""
     from vdmadrl.commands import train_runs_stacked
 
-    for out in outs:
-        if out.exists():
-            shutil.rmtree(out)
+    resumed = _start_or_resume(outs, attempt)
     res = train_runs_stacked(data, sim_dir, outs, mixer=mixer, mode=mode, seeds=seeds,
                              config=config, batch_cases=batch_cases, replicates=replicates,
-                             variant=variant)
+                             variant=variant, resume=bool(attempt))
+    _finish_attempt(outs)
     runs = [{"n_updates": int(r.n_updates), "env_steps": int(r.env_steps), "out": str(o)}
             for r, o in zip(res, outs, strict=True)]
     return {"n_updates": sum(r["n_updates"] for r in runs) / len(runs),
-            "env_steps": sum(r["env_steps"] for r in runs) / len(runs), "runs": runs}
+            "env_steps": sum(r["env_steps"] for r in runs) / len(runs), "runs": runs,
+            **resumed}
 
 
 def run_dirs(stage: Stage) -> list[Path]:
@@ -326,6 +367,7 @@ def _train_stages(config, plan: SeedPlan, out: Path, d: _Department) -> dict[str
     grid). A run's seed is that of its mixer, mode and replicate in every variant, so the
     variants are paired."""
     stages: dict[str, list[Stage]] = {}
+    n_cases = config.cases_of(d.name)  # the synthetic cohort's size: a proxy, for the costs
     for variant, train, modes, reference in config.variant_grid():
         if variant and d.name not in config.variant_departments(variant):
             continue
@@ -354,7 +396,8 @@ def _train_stages(config, plan: SeedPlan, out: Path, d: _Department) -> dict[str
                  "replicates": [int(rep) for rep in config.seeds], "config": train,
                  "batch_cases": config.batch_cases, **({"variant": variant} if variant else {})},
                 [base / f"{mixer}-{mode}-s{rep}" / "model.pt" for rep in config.seeds],
-                after=[f"simulator-{d.name}"])
+                after=[f"simulator-{d.name}"],
+                cost=_train_cost(train, mixer, mode, len(config.seeds), n_cases))
                 for mixer in config.mixers for mode in modes]
             continue
         if config.stack_runs:
@@ -367,9 +410,35 @@ def _train_stages(config, plan: SeedPlan, out: Path, d: _Department) -> dict[str
              "seed": plan.seed(f"train/{d.name}/{mixer}/{mode}/{rep}"),
              "replicate": int(rep), "config": train, "batch_cases": config.batch_cases,
              **({"variant": variant} if variant else {})},
-            [base / f"{mixer}-{mode}-s{rep}" / "model.pt"], after=[f"simulator-{d.name}"])
+            [base / f"{mixer}-{mode}-s{rep}" / "model.pt"], after=[f"simulator-{d.name}"],
+            cost=_train_cost(train, mixer, mode, 1, n_cases))
             for mixer in config.mixers for mode in modes for rep in config.seeds]
     return stages
+
+
+def _train_cost(train, mixer: str, mode: str, n_runs: int, n_cases: int) -> float:
+    """A rough relative cost of a training stage, to start the long ones first: its gradient
+    updates (online: epochs x cases x updates per case; offline: the fixed budget) times the
+    trained parameters of one run (the arithmetic of an update grows with them: ~11k for
+    VDN's agents, ~170k with WQMIX's central Q*), times the runs."""
+    updates = (train.online.n_epochs * n_cases * train.online.updates_per_case
+               if mode == "online" else train.offline.n_updates)
+    return float(n_runs * updates * _n_params(dataclasses.replace(train.learner, mixer=mixer)))
+
+
+_PARAMS: dict[str, int] = {}
+
+
+def _n_params(learner_config) -> int:
+    """Trained parameters of one learner of ``learner_config`` (a 15-wide state, 5 levels)."""
+    from vdmadrl.marl.recurrent import make_learner
+    from vdmadrl.stages import stable_hash
+
+    key = stable_hash(learner_config)
+    if key not in _PARAMS:
+        learner = make_learner(n_agents=2, n_actions=5, state_dim=15, config=learner_config)
+        _PARAMS[key] = sum(p.numel() for p in learner.params)
+    return _PARAMS[key]
 
 
 def _evaluate_stages(config, plan: SeedPlan, d: _Department,

@@ -10,6 +10,13 @@ everything downstream of it, and nothing else. :meth:`StageRunner.run` runs one 
 this process (with a progress callback when the stage takes one);
 :meth:`StageRunner.run_parallel` runs independent stages through the executor. Both stamp
 the same way, so a rerun skips a training run exactly as it skips a dataset.
+
+A stage whose function takes an ``attempt`` parameter is told its key (not part of the key:
+an option), so that it can recognise its own interrupted work: the training stages resume
+runs killed mid-way from their checkpoints when the folder was started under the same key,
+and start afresh otherwise. :meth:`StageRunner.run_parallel` starts the stages with the
+largest ``cost`` first (longest-processing-time order), so that a long stage does not start
+last and leave the other workers idle at the end.
 """
 
 from __future__ import annotations
@@ -20,7 +27,7 @@ import json
 import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -99,6 +106,8 @@ class Stage:
         options: further arguments that do not change the outputs (e.g. worker counts); not
             part of the key.
         label: what a progress bar calls it (default: ``name``).
+        cost: a rough relative estimate of its work; :meth:`StageRunner.run_parallel` starts
+            the costliest first (ties keep their order). Not part of the key.
     """
 
     name: str
@@ -108,12 +117,19 @@ class Stage:
     after: Sequence[str] = ()
     options: Mapping[str, Any] = field(default_factory=dict)
     label: str = ""
+    cost: float = 0.0
 
     def call(self, progress: Callable[[int, int], None] | None = None) -> dict:
         kwargs = {**self.kwargs, **self.options}
         if progress is not None and "progress" in inspect.signature(self.fn).parameters:
             kwargs["progress"] = progress
         return plain(self.fn(**kwargs) or {})
+
+    def with_attempt(self, key: str) -> Stage:
+        """This stage told its key (``attempt=key``) when its function takes ``attempt``."""
+        if "attempt" not in inspect.signature(self.fn).parameters:
+            return self
+        return replace(self, options={**self.options, "attempt": key})
 
 
 @dataclass
@@ -187,7 +203,7 @@ class StageRunner:
         label = stage.label or stage.name                # are not current
         cb = (lambda done, total: self.progress(label, done, total)) if self.progress else None
         t0 = time.perf_counter()
-        facts = stage.call(cb)
+        facts = stage.with_attempt("" if self.force else key).call(cb)
         self._record(stage, key, facts, time.perf_counter() - t0)
         return facts
 
@@ -195,7 +211,8 @@ class StageRunner:
         """Run independent stages through the executor (the current ones are skipped);
         returns name -> facts. Progress counts finished stages under ``label``."""
         keys = {s.name: self.key(s) for s in stages}
-        todo = [s for s in stages if not self._current(s, keys[s.name])]
+        todo = sorted((s for s in stages if not self._current(s, keys[s.name])),
+                      key=lambda s: -s.cost)
         for s in todo:
             self._stamp(s.name).unlink(missing_ok=True)
         done = 0
@@ -208,7 +225,8 @@ class StageRunner:
                 self.progress(label, done, len(todo))
 
         t0 = time.perf_counter()
-        run_jobs(todo, finished, executor=self.executor, n_workers=self.n_workers)
+        run_jobs([s.with_attempt("" if self.force else keys[s.name]) for s in todo], finished,
+                 executor=self.executor, n_workers=self.n_workers)
         if todo:
             self.timings[f"{label} (wall, {len(todo)} stages)"] = time.perf_counter() - t0
         return {s.name: self.facts[s.name] for s in stages}
