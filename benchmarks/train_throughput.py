@@ -29,6 +29,18 @@ is the figure to report once those files exist.
 each mixer trained as one stacked model (:class:`vdmadrl.marl.vectorized.StackedLearner`,
 one ``vmap``-ed step for all R) against the same runs trained one after another (one
 ``Learner`` at a time: its updates/s is the aggregate), and prints their ratio.
+
+``--overheads R`` measures two ways of cutting the cost of that stacked step, each against
+the plain float32 step in the same run (ratio > 1: faster), at R runs:
+
+* ``compile``: the vmapped loss under ``torch.compile`` (inductor's fused C++ kernels on
+  CPU; the compile time is left out, reported apart);
+* ``bf16``: the loss under ``torch.autocast("cpu", dtype=torch.bfloat16)`` (the matrix
+  products in bfloat16, AMX / AVX-512-BF16 where the CPU has them).
+
+Neither is an option of the learner: the figures say whether one should be.
+
+    .venv/bin/python benchmarks/train_throughput.py --overheads 5 --mixers vdn,cw_qmix,qplex
 """
 
 from __future__ import annotations
@@ -129,18 +141,47 @@ def _filled_buffer(rng: np.random.Generator, state_dim: int, n_actions: int) -> 
     return buf
 
 
-def stacked_updates_per_s(name: str, n_runs: int, args: argparse.Namespace) -> tuple[float, float]:
+def _wrap_loss(st: StackedLearner, how: str) -> None:
+    """Run ``st``'s vmapped loss under ``torch.compile`` (``how="compile"``) or bfloat16
+    autocast (``"bf16"``); ``"eager"`` leaves it as it is."""
+    if how == "eager":
+        return
+    plain = st._loss_fn
+    wrapped: dict[bool, object] = {}
+
+    def loss_fn(has_mask: bool):
+        if has_mask not in wrapped:
+            fn = plain(has_mask)
+            if how == "compile":
+                wrapped[has_mask] = torch.compile(fn, dynamic=False)
+            else:
+                def autocast(*a, fn=fn):
+                    with torch.autocast("cpu", dtype=torch.bfloat16):
+                        return fn(*a)
+                wrapped[has_mask] = autocast
+        return wrapped[has_mask]
+
+    st._loss_fn = loss_fn  # type: ignore[method-assign]
+
+
+def stacked_updates_per_s(name: str, n_runs: int, args: argparse.Namespace,
+                          how: str = "eager") -> tuple[float, float]:
     """Aggregate updates/s (wall, CPU) of ``n_runs`` runs stacked: each has its own buffer and
-    replay generator, and one stacked step updates all of them."""
+    replay generator, and one stacked step updates all of them (its loss run as ``how``,
+    :func:`_wrap_loss`; the warm-up, which compiles, is not timed)."""
     st = StackedLearner(n_agents=2, n_actions=args.levels, state_dim=STATE_DIM,
                         config=LearnerConfig(mixer=name), seeds=range(n_runs))
+    _wrap_loss(st, how)
     rngs = [np.random.default_rng(r) for r in range(n_runs)]
     bufs = [_filled_buffer(g, STATE_DIM, args.levels) for g in rngs]
 
     def step() -> None:
         st.update([b.sample(args.batch_size, g) for b, g in zip(bufs, rngs, strict=True)])
 
-    step()  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(3):  # warm-up (and compile)
+        step()
+    args.warmup_s = time.perf_counter() - t0
     n = 0
     w0, c0 = time.perf_counter(), time.process_time()
     while time.perf_counter() - w0 < args.seconds or n < 5:
@@ -175,6 +216,27 @@ def stacked_main(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
+def overheads_main(args: argparse.Namespace) -> list[dict]:
+    r = int(args.overheads)
+    print(f"vdmadrl stacked-step overheads | aggregate gradient updates/s of R={r} stacked runs, "
+          f"wall (CPU) | minibatch {args.batch_size} | K={args.levels} | torch "
+          f"{torch.__version__}, 1 thread | {platform.processor() or platform.machine()}")
+    print(f"{'mixer':8s} {'float32 eager':>19s} {'torch.compile':>19s} {'ratio':>5s} "
+          f"{'compile s':>9s} {'bf16 autocast':>19s} {'ratio':>5s}")
+    rows = []
+    for name in args.mixers.split(","):
+        row: dict = {"mixer": name}
+        for how in ("eager", "compile", "bf16"):
+            row[how] = stacked_updates_per_s(name, r, args, how)
+            row[how + "_warmup_s"] = args.warmup_s
+        e, c, b = row["eager"], row["compile"], row["bf16"]
+        print(f"{name:8s} {e[0]:8.1f} ({e[1]:8.1f}) {c[0]:8.1f} ({c[1]:8.1f}) {c[0] / e[0]:5.2f} "
+              f"{row['compile_warmup_s']:9.1f} {b[0]:8.1f} ({b[1]:8.1f}) {b[0] / e[0]:5.2f}",
+              flush=True)
+        rows.append(row)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--mixers", default=",".join(MIXERS), help="comma-separated registry keys")
@@ -187,7 +249,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--sim", type=Path, default=None, help="simulator directory (with --data)")
     ap.add_argument("--stacked", default=None, metavar="R,R,...",
                     help="measure R runs trained as one stacked model vs one after another")
+    ap.add_argument("--overheads", default=None, metavar="R",
+                    help="the stacked step of R runs under torch.compile and bf16 autocast")
     args = ap.parse_args(argv)
+    if args.overheads is not None:
+        torch.set_num_threads(1)
+        return overheads_main(args)
     if args.stacked is not None:
         torch.set_num_threads(1)
         return stacked_main(args)
