@@ -216,8 +216,23 @@ def stacked_main(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
+def matmul_gflops(dtype: torch.dtype, m: int = 128, k: int = 256, n: int = 256,
+                  reps: int = 300) -> float:
+    """GFLOP/s (CPU time) of one ``(m, k) @ (k, n)`` product in ``dtype``: the peak the
+    learner's widest layers (WQMIX's 256-wide central Q*) could reach on this core."""
+    a, w = torch.randn(m, k, dtype=dtype), torch.randn(k, n, dtype=dtype)
+    for _ in range(10):
+        a @ w
+    c0 = time.process_time()
+    for _ in range(reps):
+        a @ w
+    return 2 * m * k * n * reps / max(time.process_time() - c0, 1e-9) / 1e9
+
+
 def overheads_main(args: argparse.Namespace) -> list[dict]:
     r = int(args.overheads)
+    print(f"one 128 x 256 x 256 product: float32 {matmul_gflops(torch.float32):.0f} GFLOP/s, "
+          f"bfloat16 {matmul_gflops(torch.bfloat16):.0f} GFLOP/s (CPU time)")
     print(f"vdmadrl stacked-step overheads | aggregate gradient updates/s of R={r} stacked runs, "
           f"wall (CPU) | minibatch {args.batch_size} | K={args.levels} | torch "
           f"{torch.__version__}, 1 thread | {platform.processor() or platform.machine()}")
