@@ -290,8 +290,9 @@ def skip_reason(dept: str, facts: dict) -> str | None:
 
 def _department_stages(runner: StageRunner, config, plan: SeedPlan, out: Path, dept: str,
                        source: str | Path | None) -> _Department | str:
-    """Cohort, prepare, compare and simulator of one department, run in order; or the reason
-    the department has no data (its later stages are skipped)."""
+    """Cohort (and extra evaluation patients) and prepare of one department, run in order (each
+    spreads its cases over the worker processes); or the reason the department has no data
+    (its later stages are skipped). Its patient models are :func:`_model_stages`."""
     after: list[str] = []
     true_patients: tuple[Path, ...] = ()
     if source is None:
@@ -322,19 +323,29 @@ def _department_stages(runner: StageRunner, config, plan: SeedPlan, out: Path, d
     if reason is not None:
         log.warning("%s: %s", dept, reason)
         return reason
-    runner.run(Stage(f"compare-{dept}", compare_stage,
-                     {"data": d.data, "out": d.compare, "models": config.compare_models,
-                      "params": config.model_params, "seed": plan.seed(f"compare/{dept}")},
-                     [d.compare / "tables.md"], after=[f"prepare-{dept}"], label=f"compare {dept}"))
-    runner.run(Stage(f"simulator-{dept}", simulator_stage,
-                     {"data": d.data, "out": d.sim, "model": config.sim_model,
-                      "params": config.model_params.get(config.sim_model),
-                      "n_levels": config.n_levels, "seed": plan.seed(f"simulator/{dept}"),
-                      "concentrations": config.sim_concentrations,
-                      # only when set: the stage key of a one-model simulator stays as it was
-                      **({"ensemble": config.sim_ensemble} if config.sim_ensemble != 1 else {})},
-                     [d.sim], after=[f"prepare-{dept}"], label=f"simulator {dept}"))
     return d
+
+
+def _model_stages(config, plan: SeedPlan, d: _Department) -> list[Stage]:
+    """The patient-model comparison and the training simulator of one department: independent
+    of each other and of the other departments', so `reproduce` runs them all in parallel (one
+    worker each, the comparison first: it fits every model of ``compare_models``)."""
+    n = config.cases_of(d.name)
+    return [
+        Stage(f"compare-{d.name}", compare_stage,
+              {"data": d.data, "out": d.compare, "models": config.compare_models,
+               "params": config.model_params, "seed": plan.seed(f"compare/{d.name}")},
+              [d.compare / "tables.md"], after=[f"prepare-{d.name}"],
+              label=f"compare {d.name}", cost=float(n * len(config.compare_models))),
+        Stage(f"simulator-{d.name}", simulator_stage,
+              {"data": d.data, "out": d.sim, "model": config.sim_model,
+               "params": config.model_params.get(config.sim_model),
+               "n_levels": config.n_levels, "seed": plan.seed(f"simulator/{d.name}"),
+               "concentrations": config.sim_concentrations,
+               # only when set: the stage key of a one-model simulator stays as it was
+               **({"ensemble": config.sim_ensemble} if config.sim_ensemble != 1 else {})},
+              [d.sim], after=[f"prepare-{d.name}"], label=f"simulator {d.name}",
+              cost=float(n * config.sim_ensemble))]
 
 
 def _eval_cohort(runner: StageRunner, config, plan: SeedPlan, out: Path,
@@ -487,6 +498,8 @@ def reproduce(config, out: str | Path, *, source: str | Path | None = None, forc
     depts = [v for v in done.values() if not isinstance(v, str)]
     if not depts:
         raise ValueError("no department has data: " + "; ".join(f"{k}: {v}" for k, v in skipped.items()))
+    runner.run_parallel([s for d in depts for s in _model_stages(config, plan, d)],
+                        label="patient models")
     train = {d.name: _train_stages(config, plan, out, d) for d in depts}
     runner.run_parallel([s for by_variant in train.values() for stages in by_variant.values()
                          for s in stages], label="train")

@@ -233,7 +233,11 @@ class StageRunner:
 
 
 def _timed_call(stage: Stage) -> tuple[dict, float]:
-    """Run a stage in a worker: its facts and its seconds (picklable: a top-level function)."""
+    """Run a stage in a worker: its facts and its seconds (picklable: a top-level function).
+    torch runs one thread: the parallelism is the workers, one per core."""
+    import torch
+
+    torch.set_num_threads(1)
     t0 = time.perf_counter()
     facts = stage.call()
     return facts, time.perf_counter() - t0
