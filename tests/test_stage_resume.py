@@ -6,7 +6,8 @@ start costliest first.
 * ``run_parallel`` starts the stages in decreasing ``cost`` (ties in the given order).
 * A training stage killed mid-way (its run folders hold checkpoints and the attempt file of
   the same key) resumes from the checkpoints and ends with the metrics of an uninterrupted
-  run; under another key, or with no key, it starts afresh.
+  run; under another key it starts afresh, and so does a run whose checkpoint cannot be
+  resumed (its saved config differs).
 """
 
 from __future__ import annotations
@@ -61,6 +62,36 @@ def test_a_stage_is_told_its_key_unless_forced(tmp_path):
     assert lines[0]["attempt"] and lines[2]["attempt"] == "" and lines[3]["attempt"] == ""
 
 
+def record_slowly(log: str, name: str, seconds: float, fail: bool = False) -> dict:
+    """:func:`record` after ``seconds``; raises instead when ``fail``."""
+    import time
+
+    time.sleep(seconds)
+    if fail:
+        raise RuntimeError(f"stage {name} failed")
+    return record(log, name)
+
+
+def test_a_failing_stage_cancels_the_queue_and_keeps_the_running_work(tmp_path):
+    """Two worker processes, stages a (fails at once), b (2 s), then eight of 0.3 s: a's
+    error is raised; b, running when a failed, finishes and is stamped (its work is not lost
+    to the next run). The executor hands out up to n_workers + 1 calls ahead, so a few of the
+    short stages start before the failure is seen (and are stamped too); the rest never run.
+    """
+    log = tmp_path / "log.jsonl"
+    runner = StageRunner(tmp_path / "out", n_workers=2)
+    short = [f"s{i}" for i in range(8)]
+    stages = [Stage(n, record_slowly, {"log": str(log), "name": n, "seconds": t,
+                                       "fail": n == "a"}, [])
+              for n, t in [("a", 0.0), ("b", 2.0), *((n, 0.3) for n in short)]]
+    with pytest.raises(RuntimeError, match="stage a failed"):
+        runner.run_parallel(stages)
+    ran = [x["name"] for x in _lines(log)]
+    assert "b" in ran and len(set(short) & set(ran)) < len(short)
+    stamps = {p.stem for p in (tmp_path / "out" / ".stamps").glob("*.json")}
+    assert stamps == set(ran)
+
+
 def _rows(path) -> list[dict[str, str]]:
     with path.open(newline="") as fh:
         return list(csv.DictReader(fh))
@@ -70,43 +101,124 @@ class _Killed(Exception):
     pass
 
 
-def test_an_interrupted_training_stage_resumes_from_its_checkpoints(tmp_path, data_and_sim):
-    """Two stacked offline runs of 40 updates with a checkpoint every 10, killed after 25
-    stacked updates (the progress count is over both runs), resume
-    at update 20 under the same key: their metrics.csv equals the uninterrupted stage's, row
-    for row (resume is exact), the facts say it resumed, and no attempt file is left. Under
-    another key the folders are removed and trained afresh (no ``resumed_after_s``)."""
-    from vdmadrl.commands import train_runs_stacked
+def _offline_config():
     from vdmadrl.marl.config import LearnerConfig, OfflineConfig, TrainConfig
+
+    return TrainConfig(tensorboard=False, checkpoint_every=10,
+                       learner=LearnerConfig(agent_hidden=(8,), target_update_interval=5),
+                       offline=OfflineConfig(n_updates=40, batch_size=8))
+
+
+def _kill_after(n: int):
+    def kill(done: int, total: int, info: dict) -> None:
+        if done >= n:
+            raise _Killed
+    return kill
+
+
+@pytest.fixture()
+def resumed_log(caplog):
+    """The update numbers the training loops said they resumed at."""
+    import re
+
+    caplog.set_level("INFO", logger="vdmadrl")
+
+    def updates() -> list[int]:
+        return [int(m.group(1)) for r in caplog.records
+                if (m := re.search(r"resuming .* at update (\d+)", r.getMessage()))]
+    return updates
+
+
+def test_an_interrupted_stacked_stage_resumes_from_its_checkpoints(tmp_path, data_and_sim,
+                                                                     resumed_log):
+    """Two stacked offline runs of 40 updates with a checkpoint every 10, killed after 25
+    stacked updates (the progress count is over both runs), resume at update 20 under the
+    same key (both runs say so): their metrics.csv equals the uninterrupted stage's, row for
+    row (resume is exact), and the facts say it resumed. The same interrupted folders under
+    another key are removed and trained afresh (no resumption, no ``resumed_after_s``)."""
+    from vdmadrl.commands import train_runs_stacked
     from vdmadrl.pipeline import ATTEMPT_FILE, _start_or_resume, stacked_train_stage
 
     data, sim_dir, _ = data_and_sim
-    config = TrainConfig(tensorboard=False, checkpoint_every=10,
-                         learner=LearnerConfig(agent_hidden=(8,), target_update_interval=5),
-                         offline=OfflineConfig(n_updates=40, batch_size=8))
     kwargs = {"mixer": "vdn", "mode": "offline", "seeds": [3, 8], "replicates": [0, 1],
-              "config": config, "batch_cases": 2}
+              "config": _offline_config(), "batch_cases": 2}
     whole = [tmp_path / "whole" / f"s{i}" for i in range(2)]
     stacked_train_stage(data, sim_dir, whole, **kwargs)
 
-    outs = [tmp_path / "cut" / f"s{i}" for i in range(2)]
-    assert _start_or_resume(outs, "key1") == {}
+    def interrupted(name: str, key: str) -> list:
+        outs = [tmp_path / name / f"s{i}" for i in range(2)]
+        assert _start_or_resume(outs, key) is None
+        with pytest.raises(_Killed):
+            train_runs_stacked(data, sim_dir, outs, resume=True, progress=_kill_after(49),
+                               **kwargs)
+        assert all((o / ATTEMPT_FILE).exists() and (o / "checkpoint.pt").exists() for o in outs)
+        assert not any((o / "model.pt").exists() for o in outs)
+        return outs
 
-    def kill(done: int, total: int, info: dict) -> None:
-        if done >= 49:
-            raise _Killed
-
-    with pytest.raises(_Killed):
-        train_runs_stacked(data, sim_dir, outs, resume=True, progress=kill, **kwargs)
-    assert all((o / ATTEMPT_FILE).exists() and (o / "checkpoint.pt").exists() for o in outs)
-    assert not any((o / "model.pt").exists() for o in outs)
+    outs = interrupted("cut", "key1")
     facts = stacked_train_stage(data, sim_dir, outs, attempt="key1", **kwargs)
+    assert resumed_log() == [20, 20]
     assert "resumed_after_s" in facts and facts["n_updates"] == 40
     for a, b in zip(whole, outs, strict=True):
         assert _rows(a / "metrics.csv") == _rows(b / "metrics.csv")
-        assert not (b / ATTEMPT_FILE).exists()
 
-    (outs[0] / "stale.txt").write_text("from the finished attempt")
-    facts = stacked_train_stage(data, sim_dir, outs, attempt="key2", **kwargs)
-    assert "resumed_after_s" not in facts and not (outs[0] / "stale.txt").exists()
-    assert _rows(whole[0] / "metrics.csv") == _rows(outs[0] / "metrics.csv")
+    other = interrupted("other", "key1")
+    facts = stacked_train_stage(data, sim_dir, other, attempt="key2", **kwargs)
+    assert resumed_log() == [20, 20] and "resumed_after_s" not in facts
+    assert _rows(whole[0] / "metrics.csv") == _rows(other[0] / "metrics.csv")
+
+
+def test_an_interrupted_run_resumes_and_an_unresumable_one_trains_afresh(tmp_path, data_and_sim,
+                                                                        resumed_log):
+    """One run (`train_stage`'s path) killed after 25 of 40 updates resumes at update 20 and
+    ends as the uninterrupted run. A folder of the same key whose saved config.json differs
+    from the config (as one written by code with other config fields would) cannot be
+    resumed: it is trained afresh instead of failing, to the same metrics."""
+    from vdmadrl.commands import train_run
+    from vdmadrl.pipeline import _start_or_resume, train_stage
+
+    data, sim_dir, _ = data_and_sim
+    kwargs = {"mixer": "vdn", "mode": "offline", "seed": 3, "replicate": 0,
+              "config": _offline_config(), "batch_cases": 2}
+    train_stage(data, sim_dir, tmp_path / "whole", **kwargs)
+
+    def interrupted(name: str):
+        out = tmp_path / name
+        assert _start_or_resume([out], "k") is None
+        with pytest.raises(_Killed):
+            train_run(data, sim_dir, out, resume=True, progress=_kill_after(25), **kwargs)
+        return out
+
+    out = interrupted("cut")
+    facts = train_stage(data, sim_dir, out, attempt="k", **kwargs)
+    assert resumed_log() == [20] and "resumed_after_s" in facts
+    assert _rows(tmp_path / "whole" / "metrics.csv") == _rows(out / "metrics.csv")
+
+    out = interrupted("changed")
+    saved = json.loads((out / "config.json").read_text())
+    saved["checkpoint_every"] = 11
+    (out / "config.json").write_text(json.dumps(saved))
+    facts = train_stage(data, sim_dir, out, attempt="k", **kwargs)
+    assert resumed_log() == [20] and "resumed_after_s" not in facts
+    assert _rows(tmp_path / "whole" / "metrics.csv") == _rows(out / "metrics.csv")
+
+
+def test_training_costs_rank_the_central_q_mixers_first():
+    """The cost hint of a training stage is updates x trained parameters x runs: OW-QMIX (a
+    256-wide central Q*) above VDN (the agents alone), online (10 epochs x 100 cases x 16
+    updates = 16,000) above offline (the default 20,000 updates, at a tenth: 2,000 here), 5
+    runs 5x one; and a config the default 5 levels cannot build (7 levels per agent) still
+    gets a cost instead of stopping the run."""
+    import dataclasses
+
+    from vdmadrl.marl.config import LearnerConfig, OfflineConfig, OnlineConfig, TrainConfig
+    from vdmadrl.pipeline import _train_cost
+
+    train = TrainConfig(online=OnlineConfig(n_epochs=10), offline=OfflineConfig(n_updates=2000))
+    cost = {(m, mode): _train_cost(train, m, mode, 1, 100) for m in ("vdn", "ow_qmix")
+            for mode in ("online", "offline")}
+    assert cost["ow_qmix", "online"] > cost["vdn", "online"] > cost["vdn", "offline"]
+    assert cost["ow_qmix", "online"] / cost["ow_qmix", "offline"] == 16_000 / 2000
+    assert _train_cost(train, "vdn", "online", 5, 100) == 5 * cost["vdn", "online"]
+    seven = dataclasses.replace(train, learner=LearnerConfig(n_actions_per_agent=(7, 7)))
+    assert _train_cost(seven, "vdn", "offline", 1, 100) > 0

@@ -113,15 +113,17 @@ def simulator_stage(data: Path, out: Path, *, model: str, params: dict | None, n
 
 
 ATTEMPT_FILE = ".attempt.json"
-"""In a training stage's run folder while the stage runs: the stage key it was started under."""
+"""In a training stage's run folder: the stage key the folder was started under (left there
+when the stage ends: the stamp says whether the stage is current, and another key wipes it)."""
 
 
-def _start_or_resume(outs: Sequence[Path], attempt: str) -> dict:
-    """Prepare a training stage's run folders: resume them when an attempt under the same key
-    ``attempt`` was interrupted there (every folder carries its :data:`ATTEMPT_FILE`), else
-    remove them (a stale run of other settings or inputs) and mark the new attempt. Returns
-    the facts of a resumption (``{}`` for a fresh start): ``resumed_after_s``, the seconds
-    from the interrupted attempt's start to its last checkpoint (its work that counts)."""
+def _start_or_resume(outs: Sequence[Path], attempt: str) -> dict | None:
+    """Prepare a training stage's run folders: keep them to be resumed when an attempt under
+    the same stage key ``attempt`` was interrupted there (every folder carries its
+    :data:`ATTEMPT_FILE` with that key), else remove them (a stale run of other settings or
+    inputs) and mark the new attempt. Returns None for a fresh start, else the facts of the
+    resumption: ``resumed_after_s``, the seconds from the interrupted attempt's start to its
+    last checkpoint (the work that counts)."""
     from vdmadrl.io import read_json
     from vdmadrl.marl.train import CHECKPOINT_FILE
 
@@ -134,33 +136,49 @@ def _start_or_resume(outs: Sequence[Path], attempt: str) -> dict:
             log.info("resuming the interrupted runs %s from their checkpoints",
                      ", ".join(o.name for o in outs))
             return {"resumed_after_s": round(max(ckpts) - started, 1) if ckpts else 0.0}
+    _fresh(outs, attempt)
+    return None
+
+
+def _fresh(outs: Sequence[Path], attempt: str) -> None:
     for out in outs:
         if out.exists():
             shutil.rmtree(out)
         if attempt:
             out.mkdir(parents=True)
             write_json(out / ATTEMPT_FILE, {"key": attempt, "started": time.time()})
-    return {}
 
 
-def _finish_attempt(outs: Sequence[Path]) -> None:
-    for out in outs:
-        (out / ATTEMPT_FILE).unlink(missing_ok=True)
+def _train_resumable(outs: Sequence[Path], attempt: str, train: Callable[[bool], Any]
+                     ) -> tuple[Any, dict]:
+    """``train(resume)`` into ``outs``, resumed where :func:`_start_or_resume` says so. A
+    checkpoint that cannot be resumed (a run config saved by older code that wrote other
+    fields, another checkpoint format) is not an error: the runs are trained afresh.
+    Returns ``train``'s result and the resumption's facts (``{}``: fresh)."""
+    resumed = _start_or_resume(outs, attempt)
+    if resumed is None:
+        return train(bool(attempt)), {}
+    try:
+        return train(True), resumed
+    except ValueError as exc:
+        if "cannot resume" not in str(exc) and "vdmadrl checkpoint" not in str(exc):
+            raise
+        log.warning("cannot resume %s (%s): training afresh", ", ".join(map(str, outs)), exc)
+        _fresh(outs, attempt)
+        return train(True), {}
 
 
 def train_stage(data: Path, sim_dir: Path, out: Path, *, mixer: str, mode: str, seed: int,
                 replicate: int, config, batch_cases: int, variant: str = "",
                 attempt: str = "") -> dict:
     """One training run (`vdmadrl train`) from scratch, or resumed from its checkpoint when an
-    attempt under the same stage key ``attempt`` was interrupted (:func:`_start_or_resume`);
+    attempt under the same stage key ``attempt`` was interrupted (:func:`_train_resumable`);
     a stale folder of other settings is removed first."""
     from vdmadrl.commands import train_run
 
-    resumed = _start_or_resume([out], attempt)
-    res = train_run(data, sim_dir, out, mixer=mixer, mode=mode, seed=seed, config=config,
-                    batch_cases=batch_cases, replicate=replicate, variant=variant,
-                    resume=bool(attempt))
-    _finish_attempt([out])
+    res, resumed = _train_resumable([out], attempt, lambda resume: train_run(
+        data, sim_dir, out, mixer=mixer, mode=mode, seed=seed, config=config,
+        batch_cases=batch_cases, replicate=replicate, variant=variant, resume=resume))
     return {"n_updates": int(res.n_updates), "env_steps": int(res.env_steps), "out": str(out),
             **resumed}
 
@@ -174,11 +192,9 @@ def stacked_train_stage(data: Path, sim_dir: Path, outs: Sequence[Path], *, mixe
     each run's."""
     from vdmadrl.commands import train_runs_stacked
 
-    resumed = _start_or_resume(outs, attempt)
-    res = train_runs_stacked(data, sim_dir, outs, mixer=mixer, mode=mode, seeds=seeds,
-                             config=config, batch_cases=batch_cases, replicates=replicates,
-                             variant=variant, resume=bool(attempt))
-    _finish_attempt(outs)
+    res, resumed = _train_resumable(outs, attempt, lambda resume: train_runs_stacked(
+        data, sim_dir, outs, mixer=mixer, mode=mode, seeds=seeds, config=config,
+        batch_cases=batch_cases, replicates=replicates, variant=variant, resume=resume))
     runs = [{"n_updates": int(r.n_updates), "env_steps": int(r.env_steps), "out": str(o)}
             for r, o in zip(res, outs, strict=True)]
     return {"n_updates": sum(r["n_updates"] for r in runs) / len(runs),
@@ -392,7 +408,8 @@ def _train_stages(config, plan: SeedPlan, out: Path, d: _Department) -> dict[str
                  "seed": plan.seed(f"train/{d.name}/{reference}/offline/{rep}"),
                  "replicate": int(rep), "variant": variant, "mixer": f"d3rlpy_{reference}",
                  "mode": "offline"},
-                [base / f"offline-s{rep}" / "model.pt"], after=[f"simulator-{d.name}"])
+                [base / f"offline-s{rep}" / "model.pt"], after=[f"simulator-{d.name}"],
+                cost=_train_cost(train, "vdn", "offline", 1, n_cases))  # a rough stand-in
                 for rep in config.seeds if "offline" in modes]
             continue
         why = stackable(train) if config.stack_runs else "stack_runs is off"
@@ -447,8 +464,13 @@ def _n_params(learner_config) -> int:
 
     key = stable_hash(learner_config)
     if key not in _PARAMS:
-        learner = make_learner(n_agents=2, n_actions=5, state_dim=15, config=learner_config)
-        _PARAMS[key] = sum(p.numel() for p in learner.params)
+        k = max((5, *(learner_config.n_actions_per_agent or ())))
+        try:
+            learner = make_learner(n_agents=2, n_actions=k, state_dim=15, config=learner_config)
+        except ValueError:  # an ordering hint must not stop a run: the run reports the error
+            _PARAMS[key] = 1
+        else:
+            _PARAMS[key] = sum(p.numel() for p in learner.params)
     return _PARAMS[key]
 
 

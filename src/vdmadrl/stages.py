@@ -232,12 +232,13 @@ class StageRunner:
         return {s.name: self.facts[s.name] for s in stages}
 
 
-def _timed_call(stage: Stage) -> tuple[dict, float]:
-    """Run a stage in a worker: its facts and its seconds (picklable: a top-level function).
-    torch runs one thread: the parallelism is the workers, one per core."""
-    import torch
+def _timed_call(stage: Stage, worker: bool = False) -> tuple[dict, float]:
+    """Run a stage: its facts and its seconds (picklable: a top-level function). In a worker
+    process torch runs one thread: the parallelism is the workers, one per core."""
+    if worker:
+        import torch
 
-    torch.set_num_threads(1)
+        torch.set_num_threads(1)
     t0 = time.perf_counter()
     facts = stage.call()
     return facts, time.perf_counter() - t0
@@ -246,7 +247,9 @@ def _timed_call(stage: Stage) -> tuple[dict, float]:
 def run_jobs(stages: Sequence[Stage], finished: Callable[[Stage, dict, float], None], *,
              executor: str = "process", n_workers: int = 1) -> None:
     """Run stages in parallel processes or on Ray; ``finished(stage, facts, seconds)`` is
-    called in this process as each one ends. ``n_workers == 1`` runs them here, in order."""
+    called in this process as each one ends. ``n_workers == 1`` runs them here, in order.
+    When a stage fails, the stages not yet started are cancelled, the running ones finish
+    (and are recorded), then its error is raised."""
     if not stages:
         return
     if executor == "ray":
@@ -259,10 +262,21 @@ def run_jobs(stages: Sequence[Stage], finished: Callable[[Stage, dict, float], N
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
+    error: BaseException | None = None
     with ProcessPoolExecutor(max_workers=n_workers, mp_context=mp.get_context("spawn")) as pool:
-        futures = {pool.submit(_timed_call, s): s for s in stages}
+        futures = {pool.submit(_timed_call, s, True): s for s in stages}
         for fut in as_completed(futures):
+            if fut.cancelled():
+                continue
+            if fut.exception() is not None:  # the stages not yet started are not started; the
+                if error is None:            # running ones finish and are recorded
+                    error = fut.exception()
+                    for other in futures:
+                        other.cancel()
+                continue
             finished(futures[fut], *fut.result())
+    if error is not None:
+        raise error
 
 
 def _run_ray(stages: Sequence[Stage], finished: Callable[[Stage, dict, float], None],
@@ -276,7 +290,7 @@ def _run_ray(stages: Sequence[Stage], finished: Callable[[Stage, dict, float], N
         ray.init(num_cpus=n_workers, include_dashboard=False, log_to_driver=False)
     try:
         remote = ray.remote(num_cpus=1)(_timed_call)
-        refs = {remote.remote(s): s for s in stages}
+        refs = {remote.remote(s, True): s for s in stages}
         pending = list(refs)
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)
