@@ -108,6 +108,31 @@ def test_score_and_write_known_predictions(hand_df, tmp_path):
     assert back.loc["off", "bis"] == pytest.approx(2.0)
 
 
+@pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning")  # pooled R^2 of constant MBP
+@pytest.mark.parametrize("epochs_run,says", [
+    (3, "it stopped after 3 of 10 epochs and kept the weights of epoch 1"),
+    (10, "it ran all 10 epochs (early stopping did not trigger) and kept the weights of epoch 1"),
+])
+def test_the_tables_say_how_early_stopping_went(hand_df, tmp_path, epochs_run, says):
+    """A sequence model fitted with early stopping on 8 of 10 rows (the rest held out as
+    validation cases): the note says so, not "a random subsample", and says whether it
+    stopped before its 10 epochs."""
+    from vdmadrl.sim.features import make_pairs
+
+    p = make_pairs(hand_df)
+    preds = Predictions(one_step={"seq": p.Y}, open_loop={"seq": p.Y}, importances={},
+                        fit_times=pd.DataFrame({
+                            "model": ["seq"], "fit_s": [0.0], "predict_s": [0.0],
+                            "n_train_rows": [8], "epochs_run": [epochs_run], "best_epoch": [1],
+                            "params": json.dumps({"epochs": 10})}))
+    res = score_predictions(p, preds, scale=10.0)
+    md = write_tables(res, tmp_path, scale=(0.0, 10.0), n_train_rows=10,
+                      n_test_cases=2)["markdown"].read_text()
+    assert ("seq was fitted on 8 of the 10 training rows, the rest (whole training cases) held "
+            f"out for early stopping: {says} (the best validation MSE).") in md
+    assert "random subsample" not in md
+
+
 def test_compare_models_writes_the_paper_tables(toy_df, tmp_path):
     calls = []
     res = compare_models(toy_df, tmp_path, params=TINY, horizon=40,

@@ -506,15 +506,22 @@ def write_tables(result: CompareResult, out_dir: str | Path, *, scale: tuple[flo
     result.winners.to_csv(out / "winners.csv", index=False)
     result.fit_times.to_csv(out / "fit_times.csv", index=False)
     result.trajectories.to_csv(out / "trajectories.csv", index=False)
-    sub = result.fit_times[result.fit_times["n_train_rows"] < n_train_rows]
-    notes = [f"{r.model} was fitted on a random subsample of {r.n_train_rows:,} of the "
-             f"{n_train_rows:,} training rows." for r in sub.itertuples()]
+    notes = []
     for r in result.fit_times.itertuples():
-        if pd.notna(getattr(r, "best_epoch", None)):
-            notes.append(f"{r.model} stopped early: {int(r.epochs_run)} epochs, the weights of "
-                         f"epoch {int(r.best_epoch)} (the best validation MSE on held-out "
-                         f"training cases).")
-        elif pd.notna(getattr(r, "epochs_run", None)):
+        if pd.notna(getattr(r, "best_epoch", None)):  # early stopping on held-out cases
+            most = json.loads(r.params).get("epochs") if isinstance(r.params, str) else None
+            ran = (f"stopped after {int(r.epochs_run)} of {most} epochs"
+                   if most and int(r.epochs_run) < int(most) else
+                   f"ran all {int(r.epochs_run)} epochs (early stopping did not trigger)")
+            notes.append(f"{r.model} was fitted on {r.n_train_rows:,} of the {n_train_rows:,} "
+                         f"training rows, the rest (whole training cases) held out for early "
+                         f"stopping: it {ran} and kept the weights of epoch "
+                         f"{int(r.best_epoch)} (the best validation MSE).")
+            continue
+        if r.n_train_rows < n_train_rows:
+            notes.append(f"{r.model} was fitted on a random subsample of {r.n_train_rows:,} of "
+                         f"the {n_train_rows:,} training rows.")
+        if pd.notna(getattr(r, "epochs_run", None)):
             notes.append(f"{r.model} was trained for a fixed {int(r.epochs_run)} epochs.")
     report = tables_report(result.tables, result.winners, n_test_cases=n_test_cases,
                            scale=scale, notes=notes)
