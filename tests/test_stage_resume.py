@@ -222,3 +222,33 @@ def test_training_costs_rank_the_central_q_mixers_first():
     assert _train_cost(train, "vdn", "online", 5, 100) == 5 * cost["vdn", "online"]
     seven = dataclasses.replace(train, learner=LearnerConfig(n_actions_per_agent=(7, 7)))
     assert _train_cost(seven, "vdn", "offline", 1, 100) > 0
+
+
+def test_the_runner_resumes_a_training_stage_it_started(tmp_path, data_and_sim, monkeypatch,
+                                                       resumed_log):
+    """The wiring: a stacked training stage run by a ``StageRunner`` and killed after 25
+    stacked updates is resumed at update 20 by the next runner on the same root (the key it
+    passes is the one the first attempt marked), not stamped before it ends, and stamped
+    after; a forced runner trains it afresh."""
+    import vdmadrl.commands as commands
+    from vdmadrl.pipeline import stacked_train_stage
+
+    data, sim_dir, _ = data_and_sim
+    outs = [tmp_path / "runs" / f"s{i}" for i in range(2)]
+    stage = Stage("train-vdn-offline", stacked_train_stage,
+                  {"data": data, "sim_dir": sim_dir, "outs": outs, "mixer": "vdn",
+                   "mode": "offline", "seeds": [3, 8], "replicates": [0, 1],
+                   "config": _offline_config(), "batch_cases": 2},
+                  [o / "model.pt" for o in outs])
+    real = commands.train_runs_stacked
+    monkeypatch.setattr(commands, "train_runs_stacked",
+                        lambda *a, **k: real(*a, progress=_kill_after(49), **k))
+    with pytest.raises(_Killed):
+        StageRunner(tmp_path / "root").run(stage)
+    assert not (tmp_path / "root" / ".stamps" / "train-vdn-offline.json").exists()
+    monkeypatch.setattr(commands, "train_runs_stacked", real)
+    StageRunner(tmp_path / "root").run(stage)
+    assert resumed_log() == [20, 20]
+    assert (tmp_path / "root" / ".stamps" / "train-vdn-offline.json").exists()
+    StageRunner(tmp_path / "root", force=True).run(stage)
+    assert resumed_log() == [20, 20]
