@@ -467,7 +467,7 @@ def reproduce_cmd(
     def progress(stage: str, done: int, total: int) -> None:
         bar = bars.get(stage)
         if bar is None:
-            unit = {"compare": "model", "train": "run", "evaluate": "run"}.get(stage.split()[0], "case")
+            unit = {"compare": "model", "patient": "stage", "train": "run", "evaluate": "run"}.get(stage.split()[0], "case")
             bar = bars[stage] = tqdm(total=total, desc=stage, unit=unit, dynamic_ncols=True)
         bar.n = done
         bar.refresh()
