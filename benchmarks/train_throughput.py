@@ -165,10 +165,10 @@ def _wrap_loss(st: StackedLearner, how: str) -> None:
 
 
 def stacked_updates_per_s(name: str, n_runs: int, args: argparse.Namespace,
-                          how: str = "eager") -> tuple[float, float]:
+                          how: str = "eager") -> tuple[float, float, float]:
     """Aggregate updates/s (wall, CPU) of ``n_runs`` runs stacked: each has its own buffer and
     replay generator, and one stacked step updates all of them (its loss run as ``how``,
-    :func:`_wrap_loss`; the warm-up, which compiles, is not timed)."""
+    :func:`_wrap_loss`); and the seconds of the warm-up (which compiles), not timed."""
     st = StackedLearner(n_agents=2, n_actions=args.levels, state_dim=STATE_DIM,
                         config=LearnerConfig(mixer=name), seeds=range(n_runs))
     _wrap_loss(st, how)
@@ -181,14 +181,14 @@ def stacked_updates_per_s(name: str, n_runs: int, args: argparse.Namespace,
     t0 = time.perf_counter()
     for _ in range(3):  # warm-up (and compile)
         step()
-    args.warmup_s = time.perf_counter() - t0
+    warmup_s = time.perf_counter() - t0
     n = 0
     w0, c0 = time.perf_counter(), time.process_time()
     while time.perf_counter() - w0 < args.seconds or n < 5:
         step()
         n += 1
     w = time.perf_counter() - w0
-    return n_runs * n / w, n_runs * n / max(time.process_time() - c0, 1e-9)
+    return n_runs * n / w, n_runs * n / max(time.process_time() - c0, 1e-9), warmup_s
 
 
 def stacked_main(args: argparse.Namespace) -> list[dict]:
@@ -243,10 +243,9 @@ def overheads_main(args: argparse.Namespace) -> list[dict]:
         row: dict = {"mixer": name}
         for how in ("eager", "compile", "bf16"):
             row[how] = stacked_updates_per_s(name, r, args, how)
-            row[how + "_warmup_s"] = args.warmup_s
         e, c, b = row["eager"], row["compile"], row["bf16"]
         print(f"{name:8s} {e[0]:8.1f} ({e[1]:8.1f}) {c[0]:8.1f} ({c[1]:8.1f}) {c[0] / e[0]:5.2f} "
-              f"{row['compile_warmup_s']:9.1f} {b[0]:8.1f} ({b[1]:8.1f}) {b[0] / e[0]:5.2f}",
+              f"{c[2]:9.1f} {b[0]:8.1f} ({b[1]:8.1f}) {b[0] / e[0]:5.2f}",
               flush=True)
         rows.append(row)
     return rows
