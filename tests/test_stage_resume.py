@@ -173,7 +173,8 @@ def test_an_interrupted_run_resumes_and_an_unresumable_one_trains_afresh(tmp_pat
     """One run (`train_stage`'s path) killed after 25 of 40 updates resumes at update 20 and
     ends as the uninterrupted run. A folder of the same key whose saved config.json differs
     from the config (as one written by code with other config fields would) cannot be
-    resumed: it is trained afresh instead of failing, to the same metrics."""
+    resumed: it is trained afresh instead of failing, to the same metrics; so is one whose
+    checkpoint was cut short."""
     from vdmadrl.commands import train_run
     from vdmadrl.pipeline import _start_or_resume, train_stage
 
@@ -198,6 +199,13 @@ def test_an_interrupted_run_resumes_and_an_unresumable_one_trains_afresh(tmp_pat
     saved = json.loads((out / "config.json").read_text())
     saved["checkpoint_every"] = 11
     (out / "config.json").write_text(json.dumps(saved))
+    facts = train_stage(data, sim_dir, out, attempt="k", **kwargs)
+    assert resumed_log() == [20] and "resumed_after_s" not in facts
+    assert _rows(tmp_path / "whole" / "metrics.csv") == _rows(out / "metrics.csv")
+
+    out = interrupted("cut_checkpoint")  # a checkpoint cut short, as by a full disk
+    blob = (out / "checkpoint.pt").read_bytes()
+    (out / "checkpoint.pt").write_bytes(blob[:len(blob) // 2])
     facts = train_stage(data, sim_dir, out, attempt="k", **kwargs)
     assert resumed_log() == [20] and "resumed_after_s" not in facts
     assert _rows(tmp_path / "whole" / "metrics.csv") == _rows(out / "metrics.csv")

@@ -155,14 +155,14 @@ def _train_resumable(outs: Sequence[Path], attempt: str, train: Callable[[bool],
     checkpoint that cannot be resumed (a run config saved by older code that wrote other
     fields, another checkpoint format) is not an error: the runs are trained afresh.
     Returns ``train``'s result and the resumption's facts (``{}``: fresh)."""
+    from vdmadrl.marl.train import ResumeError
+
     resumed = _start_or_resume(outs, attempt)
     if resumed is None:
         return train(bool(attempt)), {}
     try:
         return train(True), resumed
-    except ValueError as exc:
-        if "cannot resume" not in str(exc) and "vdmadrl checkpoint" not in str(exc):
-            raise
+    except ResumeError as exc:
         log.warning("cannot resume %s (%s): training afresh", ", ".join(map(str, outs)), exc)
         _fresh(outs, attempt)
         return train(True), {}

@@ -19,7 +19,7 @@ from vdmadrl.marl.config import (
 from vdmadrl.marl.games import ToyBatchedEnv
 from vdmadrl.marl.learner import Learner
 from vdmadrl.marl.recurrent import RecurrentLearner, load_learner, offline_dataset
-from vdmadrl.marl.train import _CsvLog, run_training
+from vdmadrl.marl.train import ResumeError, _CsvLog, run_training
 
 
 class Interrupt(Exception):
@@ -149,10 +149,11 @@ def test_refuses_to_overwrite_and_checks_config_on_resume(tmp_path, clinician_se
     ts, _ = clinician_set
     cfg = offline_config("vdn")
     run_training(cfg, tmp_path, transitions=ts, n_actions=3)
-    with pytest.raises(ValueError, match="already holds a run"):
+    with pytest.raises(ValueError, match="already holds a run") as refused:
         run_training(cfg, tmp_path, transitions=ts, n_actions=3)
+    assert not isinstance(refused.value, ResumeError)  # not an unresumable run: a user error
     other = TrainConfig(**{**cfg.__dict__, "seed": 99})
-    with pytest.raises(ValueError, match=r"config\.json differs"):
+    with pytest.raises(ResumeError, match=r"config\.json differs"):
         run_training(other, tmp_path, transitions=ts, n_actions=3, resume=True)
     with pytest.raises(ValueError, match="needs env"):
         run_training(online_config(), tmp_path / "x")
@@ -216,8 +217,8 @@ def test_damaged_checkpoint_on_resume_is_one_clear_error(tmp_path, clinician_set
     ts, _ = clinician_set
     cut = _cut_run(tmp_path, ts)
     _damage_torch_file(cut / "checkpoint.pt", damage)
-    with pytest.raises(ValueError, match=rf"checkpoint\.pt is not a vdmadrl checkpoint or is "
-                                         rf"damaged \({cause}"):
+    with pytest.raises(ResumeError, match=rf"checkpoint\.pt is not a vdmadrl checkpoint or is "
+                                          rf"damaged \({cause}"):
         run_training(offline_config(), cut, transitions=ts, n_actions=3, resume=True)
 
 

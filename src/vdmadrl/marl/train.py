@@ -52,7 +52,7 @@ from vdmadrl.marl.recurrent import RecurrentLearner, check_data, make_learner, r
 from vdmadrl.marl.sequences import SequenceSet
 from vdmadrl.marl.value_check import VALUE_CHECK_FILE, value_check
 
-__all__ = ["TrainResult", "run_training"]
+__all__ = ["ResumeError", "TrainResult", "run_training"]
 
 log = logging.getLogger(__name__)
 
@@ -147,13 +147,56 @@ def _is_number(value: str) -> bool:
     return True
 
 
+class ResumeError(ValueError):
+    """A run folder that this code cannot resume: its ``config.json`` is missing, damaged or
+    differs from the run's config (other settings, or older code that wrote other fields), or
+    its checkpoint is damaged, of another format or of other dimensions. `reproduce` trains
+    such a run afresh; `vdmadrl train --resume` reports it."""
+
+
+def unresumable(path: Path, cause: BaseException | str) -> ResumeError:
+    """The :class:`ResumeError` for a checkpoint ``path`` that cannot be loaded (``cause``)."""
+    return ResumeError(str(damaged(path, "vdmadrl checkpoint", cause)))
+
+
+def _open_run_folder(out: Path, cfg_dict: dict[str, Any], dims: dict[str, int], resume: bool,
+                     logs: tuple[str, ...]) -> dict[str, Any] | None:
+    """Check a run folder ``out`` and write its ``config.json``; returns the checkpoint to
+    resume from (``resume`` and one exists), else None after removing the old ``logs``.
+
+    Raises:
+        ResumeError: the folder's run cannot be resumed (see the class).
+        ValueError: not ``resume`` and ``out`` already holds a run.
+    """
+    ckpt_path = out / CHECKPOINT_FILE
+    checkpoint = None
+    if resume and ckpt_path.exists():
+        try:
+            saved = read_json(out / CONFIG_FILE, what="run config")
+        except (FileNotFoundError, ValueError) as exc:
+            raise ResumeError(f"cannot resume {out}: {exc}") from None
+        if saved != cfg_dict:
+            raise ResumeError(f"cannot resume {out}: its config.json differs from this config")
+        checkpoint = _load_checkpoint(ckpt_path, dims)
+    elif not resume and (ckpt_path.exists() or (out / METRICS_FILE).exists()):
+        raise ValueError(f"{out} already holds a run; pass resume=True or choose another out_dir")
+    else:
+        for name in logs:
+            (out / name).unlink(missing_ok=True)
+    write_json(out / CONFIG_FILE, cfg_dict, indent=2)
+    return checkpoint
+
+
 def _load_checkpoint(path: Path, dims: dict[str, int]) -> dict[str, Any]:
-    ckpt = load_torch(path, what="vdmadrl checkpoint")
+    try:
+        ckpt = load_torch(path, what="vdmadrl checkpoint")
+    except ValueError as exc:
+        raise ResumeError(str(exc)) from None
     keys = {"dims", "learner", "generators", "online_state"}
     if not isinstance(ckpt, dict) or not keys <= set(ckpt):
-        raise damaged(path, "vdmadrl checkpoint", f"expected the keys {sorted(keys)}")
+        raise unresumable(path, f"expected the keys {sorted(keys)}")
     if ckpt["dims"] != dims:
-        raise ValueError(f"cannot resume from {path}: checkpoint dims {ckpt['dims']} != {dims}")
+        raise ResumeError(f"cannot resume from {path}: checkpoint dims {ckpt['dims']} != {dims}")
     return ckpt
 
 
@@ -186,8 +229,10 @@ def run_training(config: TrainConfig, out_dir: str | Path, *, env: BatchedEnv | 
         value_case_ids: the cases the check takes its first ``config.value_check_cases`` (by
             id) from; default ``case_ids``.
     Raises:
+        ResumeError: ``resume`` and the run in ``out_dir`` cannot be resumed (its config
+            differs, or its checkpoint is damaged or of other dimensions).
         ValueError: missing inputs for the mode; ``out_dir`` holds a run and ``resume`` is
-            False; the config differs from the one of the run being resumed.
+            False.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -218,18 +263,8 @@ def run_training(config: TrainConfig, out_dir: str | Path, *, env: BatchedEnv | 
                 raise ValueError(f"value_env.{name}={getattr(value_env, name)} but the run "
                                  f"has {name}={value}")
 
-    checkpoint = None
-    if resume and ckpt_path.exists():
-        saved = read_json(out / CONFIG_FILE, what="run config")
-        if saved != cfg_dict:
-            raise ValueError(f"cannot resume {out}: its config.json differs from this config")
-        checkpoint = _load_checkpoint(ckpt_path, dims)
-    elif not resume and (ckpt_path.exists() or (out / METRICS_FILE).exists()):
-        raise ValueError(f"{out} already holds a run; pass resume=True or choose another out_dir")
-    else:
-        for name in (METRICS_FILE, EPISODES_FILE, VALUE_CHECK_FILE):
-            (out / name).unlink(missing_ok=True)
-    write_json(out / CONFIG_FILE, cfg_dict, indent=2)
+    checkpoint = _open_run_folder(out, cfg_dict, dims, resume,
+                                  (METRICS_FILE, EPISODES_FILE, VALUE_CHECK_FILE))
 
     learner = make_learner(**dims, config=config.learner, seed=config.seed)
     generators = OnlineGenerators.from_seed(config.seed)
@@ -244,7 +279,7 @@ def run_training(config: TrainConfig, out_dir: str | Path, *, env: BatchedEnv | 
                 buffer.load_state_dict(checkpoint["buffer"])
                 online_state = OnlineState(**checkpoint["online_state"])
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-            raise damaged(ckpt_path, "vdmadrl checkpoint", exc) from None
+            raise unresumable(ckpt_path, exc) from None
         log.info("resuming %s at update %d", out, learner.n_updates)
 
     metrics_log = _CsvLog(out / METRICS_FILE)

@@ -44,7 +44,7 @@ import numpy as np
 import torch
 from torch.func import functional_call, vmap
 
-from vdmadrl.io import damaged, read_json, save_torch, write_json
+from vdmadrl.io import save_torch
 from vdmadrl.marl import losses
 from vdmadrl.marl.buffer import ReplayBuffer, TransitionBatch, TransitionSet
 from vdmadrl.marl.config import (
@@ -65,7 +65,6 @@ from vdmadrl.marl.online import (
 )
 from vdmadrl.marl.train import (
     CHECKPOINT_FILE,
-    CONFIG_FILE,
     EPISODES_FILE,
     METRICS_FILE,
     MODEL_FILE,
@@ -73,8 +72,9 @@ from vdmadrl.marl.train import (
     TrainResult,
     _CsvLog,
     _json_roundtrip,
-    _load_checkpoint,
+    _open_run_folder,
     _tensorboard,
+    unresumable,
 )
 
 __all__ = [
@@ -748,19 +748,8 @@ class _RunFiles:
         self.out.mkdir(parents=True, exist_ok=True)
         cfg_dict = _json_roundtrip(config_to_dict(config))
         self.ckpt_path = self.out / CHECKPOINT_FILE
-        self.checkpoint = None
-        if resume and self.ckpt_path.exists():
-            saved = read_json(self.out / CONFIG_FILE, what="run config")
-            if saved != cfg_dict:
-                raise ValueError(f"cannot resume {self.out}: its config.json differs from this config")
-            self.checkpoint = _load_checkpoint(self.ckpt_path, dims)
-        elif not resume and (self.ckpt_path.exists() or (self.out / METRICS_FILE).exists()):
-            raise ValueError(f"{self.out} already holds a run; pass resume=True or choose another "
-                             f"out_dir")
-        else:
-            for name in (METRICS_FILE, EPISODES_FILE):
-                (self.out / name).unlink(missing_ok=True)
-        write_json(self.out / CONFIG_FILE, cfg_dict, indent=2)
+        self.checkpoint = _open_run_folder(self.out, cfg_dict, dims, resume,
+                                           (METRICS_FILE, EPISODES_FILE))
         self.generators = OnlineGenerators.from_seed(config.seed)
         self.buffer = ReplayBuffer(config.online.buffer_capacity, dims["state_dim"],
                                    dims["n_agents"])
@@ -775,7 +764,7 @@ class _RunFiles:
                     self.buffer.load_state_dict(self.checkpoint["buffer"])
                     self.online_state = OnlineState(**self.checkpoint["online_state"])
             except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-                raise damaged(self.ckpt_path, "vdmadrl checkpoint", exc) from None
+                raise unresumable(self.ckpt_path, exc) from None
             log.info("resuming %s at update %d", self.out, stacked.n_updates[run])
         n_done = int(stacked.n_updates[run])
         self.metrics = _CsvLog(self.out / METRICS_FILE)
@@ -837,7 +826,7 @@ def run_training_stacked(configs: Sequence[TrainConfig], out_dirs: Sequence[str 
         progress: ``progress(done, total, info)`` over all runs (episodes online, gradient
             steps offline); ``info`` has ``run`` and that run's latest row.
     Raises:
-        ValueError: as ``run_training``; configs that differ in more than the seed; as many
+        ResumeError, ValueError: as ``run_training``; configs that differ in more than the seed; as many
             out_dirs as configs.
     """
     configs = list(configs)
