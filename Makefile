@@ -9,6 +9,11 @@ BIN    := $(VENV)/bin
 TORCH  ?= torch==2.13.0
 DEMO   ?= demo
 PRESET ?= quick
+# `make test` runs the test files in parallel (pytest-xdist), one worker per core up to 4
+# (each test file stays on one worker, so its module fixtures are built once);
+# TEST_WORKERS=0 runs them in this process.
+TEST_WORKERS ?= auto
+XDIST  := -n $(TEST_WORKERS) --maxprocesses 4 --dist loadfile
 
 .PHONY: demo test test-all lint bench clean
 
@@ -22,10 +27,10 @@ demo: $(BIN)/.installed
 	$(BIN)/vdmadrl reproduce --preset $(PRESET) --out $(DEMO)
 
 test: $(BIN)/.installed
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest $(XDIST)
 
 test-all: $(BIN)/.installed
-	$(BIN)/python -m pytest -m ""
+	$(BIN)/python -m pytest $(XDIST) -m ""
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check src tests benchmarks
