@@ -429,3 +429,63 @@ def test_fqe_with_a_grown_partition_is_fqe(mdp_data):
         mdp_data.reward) else v for k, v in vars(mdp_data).items()})
     with pytest.raises(ValueError, match="other transitions"):
         fqe(fewer, pi_encoded, partition=part)
+
+
+
+def _direct_averager(train, nxt, init, reward, not_done, gamma, horizons, n_cells):
+    """The averager from its definition, one cell and one point at a time: ``mu_l`` = mean
+    of the targets ``r + gamma * not_done * Q(s', pi(s'))`` of the training points in cell
+    l (NaN for a cell without any), ``Q(x) = (1/M) sum_m mu[cell_m(x)]``; a case's value is
+    Q at its first point after its H backups (or at convergence for H = inf)."""
+    m = train.shape[1]
+    mu, q = np.zeros(n_cells), np.zeros(len(reward))
+    values = np.full(len(horizons), np.nan)
+    for h in range(1, 5001):
+        y = [reward[i] + (gamma * q[i] if not_done[i] else 0.0) for i in range(len(reward))]
+        mu_new = np.array([np.mean([y[i] for i in range(len(y)) if c in train[i]])
+                           if (train == c).any() else np.nan for c in range(n_cells)])
+        q = np.array([sum(mu_new[c] for c in row) / m for row in nxt])
+        at_init = np.array([sum(mu_new[c] for c in row) / m for row in init])
+        values[horizons == h] = at_init[horizons == h]
+        if np.isinf(horizons).all() and np.nanmax(np.abs(mu_new - mu)) < 1e-13:
+            return at_init
+        mu = mu_new
+    return values
+
+
+@pytest.mark.parametrize("horizon", ["finite", "infinite"])
+def test_averager_kernel_equals_the_definition(horizon):
+    """``_averager_fqe`` (the numba backups) against the averager computed from its
+    definition, on random cells: 40 training points in 3 partitions of 6 cells each (ids
+    numbered partition by partition), a quarter of the transitions terminal, cell 17
+    holding no training point. Finite horizons of 1-4 backups: cell 17 is the next cell of
+    one terminal point (no effect: its target is the reward) and of one other point, whose
+    NaN reaches only the cases whose backups pass through it. Infinite horizon (gamma 0.8):
+    only the terminal point queries cell 17. Each value equals the direct one to rounding,
+    and the same values are NaN."""
+    from vdmadrl.eval.ope.fitted_q import _averager_fqe
+
+    rng = np.random.default_rng(4)
+    n, m, per = 40, 3, 6
+    train = rng.integers(0, per - 1, (n, m)) + per * np.arange(m)  # never the last cell
+    train[:, :2] = rng.integers(0, per, (n, 2)) + per * np.arange(2)
+    nxt = rng.integers(0, per - 1, (n, m)) + per * np.arange(m)
+    init = rng.integers(0, per - 1, (8, m)) + per * np.arange(m)
+    reward = rng.normal(size=n)
+    not_done = (rng.random(n) > 0.25).astype(float)
+    terminal = int(np.flatnonzero(not_done == 0)[0])
+    nxt[terminal, 2] = 17
+    if horizon == "finite":
+        nxt[int(np.flatnonzero(not_done > 0)[0]), 2] = 17
+        gamma, horizons = 1.0, rng.integers(1, 5, 8).astype(float)
+    else:
+        gamma, horizons = 0.8, np.full(8, np.inf)
+    got, n_iter, converged = _averager_fqe(train, nxt, init, reward, not_done, gamma,
+                                           horizons, 5000, 1e-12)
+    want = _direct_averager(train, nxt, init, reward, not_done, gamma, horizons, m * per)
+    assert converged and n_iter == (horizons.max() if horizon == "finite" else n_iter) >= 1
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10)
+    assert not np.isnan(want).all()
+    if horizon == "finite":
+        assert np.isnan(want).any()

@@ -230,9 +230,9 @@ def ope_estimates(dataset: pd.DataFrame, sim: Any, policies: Sequence[Any], *, s
         n_trees, min_samples_leaf: FQE's extra-trees averager. The default 100 trees: on
             the smoke preset's test cases the spread of a policy's FQE per step over forest
             seeds was about 0.013 with 20 trees, 0.007 with 50 and 0.004 with 100. Cost on
-            one core, the partition grown once per department: about 0.15 s per policy on
-            the smoke preset (400 test transitions) and 1.5-2 s on the quick preset
-            (4,000-4,800), most of it the backups, one per step of the longest case.
+            one core, the partition grown once per department: most of it the backups,
+            one per step of the longest case; 5.7 s per policy at the paper's size
+            (``benchmarks/ope.py``: 38,531 transitions, 499 backups).
         floor: the behaviour model's probability floor (each per-step ratio <= ~1/floor).
         progress: ``progress(done, total)`` over the policies of all departments.
 

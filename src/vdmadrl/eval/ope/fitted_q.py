@@ -10,8 +10,8 @@ import logging
 from dataclasses import dataclass
 from typing import Any
 
+import numba
 import numpy as np
-from scipy import sparse
 
 from vdmadrl.eval.ope.logged import (
     Horizon,
@@ -75,69 +75,131 @@ class FQEResult:
 
 
 def _averager_fqe(
-    members: sparse.csr_matrix, at_next: sparse.csr_matrix, at_init: sparse.csr_matrix,
+    train_cells: np.ndarray, next_cells: np.ndarray, init_cells: np.ndarray,
     reward: np.ndarray, not_done: np.ndarray, gamma: float, horizons: np.ndarray,
     max_iter: int, tol: float,
 ) -> tuple[np.ndarray, int, bool]:
-    """FQE with a fixed averager: ``Q(x) = sum_l A[x, l] mu_l``, ``mu_l`` = mean of the
-    targets of the training points in cell l.
+    """FQE with a fixed averager over M partitions of the data: ``Q(x) = (1/M) sum_m
+    mu[cell_m(x)]``, ``mu_l`` = mean of the targets of the training points in cell l.
 
     Args:
-        members: (N, L) training point i in cell l (weights 1/M over M partitions).
-        at_next: (N, L) the same for the points ``(s'_i, pi(s'_i))``.
-        at_init: (n0, L) the same for the cases' ``(s_0, pi(s_0))``.
+        train_cells: (N, M) the cell of training point i in partition m (cell ids are
+            global: each partition has its own).
+        next_cells: (N, M) the same for the points ``(s'_i, pi(s'_i))``.
+        init_cells: (n0, M) the same for the cases' ``(s_0, pi(s_0))``.
         reward, not_done: (N,).
         horizons: (n0,) backups per case (inf: iterate to convergence).
 
     Returns:
         (n0,) values, iterations run, converged.
 
-    Each backup ``mu <- C (r + gamma * not_done * (A_next mu))`` with C the row-normalised
-    transpose of ``members`` is a gamma-contraction in the sup norm (C and A_next average),
-    so for gamma < 1 the error after stopping is at most ``gamma / (1 - gamma) * max|dmu|``;
-    iteration stops when that bound is below ``tol``. Cells with no training point get
-    NaN and make every value that reaches them NaN.
+    Each backup ``mu <- C (r + gamma * not_done * (A_next mu))``, with C the cell means of
+    the training points and A_next the mean over partitions at the next points, is a
+    gamma-contraction in the sup norm (C and A_next average), so for gamma < 1 the error
+    after stopping is at most ``gamma / (1 - gamma) * max|dmu|``; iteration stops when that
+    bound is below ``tol``. Cells with no training point get NaN and make every value that
+    reaches them NaN.
+
+    The backups run in :func:`_backups` (numba): each is two passes over the N x M cell
+    ids, a scatter-add of the targets into their cells and a gather at the next points,
+    partition by partition so that one partition's cell sums stay in cache. The obvious form, two
+    scipy sparse products per backup, gives the same values to rounding and makes a
+    policy's FQE 3.1x slower at the paper's size (``benchmarks/ope.py``: 17.8 s against
+    5.7 s at 38,531 transitions, 100 trees, 499 backups).
     """
-    counts = np.asarray(members.sum(axis=0)).ravel()
-    empty = counts == 0
-    scale = np.where(empty, 0.0, 1.0 / np.where(empty, 1.0, counts))
-    smoother = (sparse.diags(scale) @ members.T).tocsr()           # (L, N), rows sum to 1
-    values = np.full(len(horizons), np.nan)
+    n, m = train_cells.shape
+    # renumber the cells that occur (a tree's internal nodes never do) densely, so the
+    # means that one backup reads are packed together
+    ids = np.concatenate([train_cells.ravel(), next_cells.ravel(), init_cells.ravel()])
+    used = np.zeros(int(ids.max()) + 1 if ids.size else 0, bool)
+    used[ids] = True
+    dense = np.cumsum(used) - 1
+    n_cells = int(used.sum())
+    train, nxt, init = (np.ascontiguousarray(dense[c].T, dtype=np.int32)
+                        for c in (train_cells, next_cells, init_cells))
+    count = np.bincount(train.ravel(), minlength=n_cells).astype(np.float64)
+    # partition m's cells are the ids [block[m], block[m + 1]) (ids are numbered partition
+    # by partition)
+    lo = np.minimum(np.minimum(train.min(axis=1), nxt.min(axis=1)), init.min(axis=1))
+    block = np.append(lo, n_cells).astype(np.int64)
+    if np.any(np.diff(block) < 0) or block[0] != 0:
+        raise ValueError("the cells must be numbered partition by partition")
     finite = np.isfinite(horizons)
-    n_iter = int(horizons[finite].max()) if finite.all() else max_iter
-    mu = np.zeros(members.shape[1])
-    q_next = np.zeros(members.shape[0])
-    converged = True
-    cont = not_done > 0
-    for h in range(1, n_iter + 1):
-        mu_new = smoother @ (reward + gamma * np.where(cont, q_next, 0.0))
-        mu_new[empty] = np.nan
-        q_next = at_next @ mu_new
-        done = horizons == h
-        if done.any():
-            values[done] = (at_init @ mu_new)[done]
-        if not finite.all():
-            with np.errstate(invalid="ignore"):
-                delta = np.nanmax(np.abs(mu_new - mu)) if (~empty).any() else 0.0
-            if gamma / (1.0 - gamma) * delta <= tol:
-                mu = mu_new
-                break
-        mu = mu_new
-    else:
-        if not finite.all():
-            converged = False
-            log.warning("FQE: no convergence in %d iterations (gamma %.4g)", max_iter, gamma)
-    if not finite.all():
-        values[~finite] = (at_init @ mu)[~finite]
+    n_iter = int(horizons[finite].max()) if finite.all() and finite.size else max_iter
+    h_int = np.where(finite, horizons, -1.0).astype(np.int64)
+    values, h, converged = _backups(
+        train, count, block, nxt, init, np.asarray(reward, np.float64), np.asarray(not_done) > 0,
+        float(gamma), h_int, n_iter, bool(finite.all()), float(tol))
+    if not converged:
+        log.warning("FQE: no convergence in %d iterations (gamma %.4g)", max_iter, gamma)
     return values, h, converged
 
 
-def _indicator(cells: np.ndarray, n_cells: int) -> sparse.csr_matrix:
-    """(n, M) cell ids -> (n, L) sparse matrix with 1/M at each point's M cells."""
-    n, m = cells.shape
-    data = np.full(n * m, 1.0 / m)
-    rows = np.repeat(np.arange(n), m)
-    return sparse.csr_matrix((data, (rows, cells.ravel())), shape=(n, n_cells))
+@numba.njit(cache=True, nogil=True)
+def _gather_mean(mu: np.ndarray, cells_t: np.ndarray, out: np.ndarray) -> None:
+    """``out[i] = mean_m mu[cells_t[m, i]]``, partition by partition."""
+    m, n = cells_t.shape
+    out[:] = 0.0
+    for t in range(m):
+        for i in range(n):
+            out[i] += mu[cells_t[t, i]]
+    out /= m
+
+
+@numba.njit(cache=True, nogil=True)
+def _backups(train_t, count, block, next_t, init_t, reward, cont, gamma, horizons, n_iter,
+             finite, tol):
+    """The backups of :func:`_averager_fqe`: ``train_t``, ``next_t`` / ``init_t`` (M, N) /
+    (M, n0) the cells of the training, next and initial points, partition m's cells the ids
+    ``[block[m], block[m + 1])``, ``count`` (n_cells,) the training points per cell,
+    ``horizons`` (n0,) the finite horizons (-1: infinite, with ``finite`` False). Returns
+    (values, iterations, converged)."""
+    n_cells, n, n0 = count.size, reward.size, init_t.shape[1]
+    mu = np.zeros(n_cells)
+    mu_new = np.empty(n_cells)
+    q = np.zeros(n)
+    y = np.empty(n)
+    at_init = np.empty(n0)
+    values = np.full(n0, np.nan)
+    h = 0
+    converged = finite
+    for h in range(1, n_iter + 1):
+        for i in range(n):
+            y[i] = reward[i] + gamma * q[i] if cont[i] else reward[i] + gamma * 0.0
+        for t in range(train_t.shape[0]):  # one partition's block at a time, in cache
+            mu_new[block[t]:block[t + 1]] = 0.0
+            for i in range(n):
+                mu_new[train_t[t, i]] += y[i]
+            for c in range(block[t], block[t + 1]):
+                mu_new[c] = mu_new[c] / count[c] if count[c] > 0 else np.nan
+        _gather_mean(mu_new, next_t, q)
+        done = False
+        for j in range(n0):
+            if horizons[j] == h:
+                done = True
+        if done:
+            _gather_mean(mu_new, init_t, at_init)
+            for j in range(n0):
+                if horizons[j] == h:
+                    values[j] = at_init[j]
+        if not finite:
+            delta = 0.0
+            for c in range(n_cells):
+                d = abs(mu_new[c] - mu[c])
+                if d > delta:  # False for NaN, as nanmax skips it
+                    delta = d
+            mu, mu_new = mu_new, mu
+            if gamma / (1.0 - gamma) * delta <= tol:
+                converged = True
+                break
+        else:
+            mu, mu_new = mu_new, mu
+    if not finite:
+        _gather_mean(mu, init_t, at_init)
+        for j in range(n0):
+            if horizons[j] < 0:
+                values[j] = at_init[j]
+    return values, h, converged
 
 
 def _result(d: _Logged, values: np.ndarray, horizons: np.ndarray, gamma: float, n_iter: int,
@@ -204,8 +266,7 @@ def fqe_tabular(
     n_unsupported = int(np.sum(~queried))
     horizons = _case_horizons(d, horizon)
     values, n_iter, conv = _averager_fqe(
-        _indicator(train[:, None], n_cells), _indicator(nxt[:, None], n_cells),
-        _indicator(init[:, None], n_cells), d.reward, not_done, gamma, horizons,
+        train[:, None], nxt[:, None], init[:, None], d.reward, not_done, gamma, horizons,
         max_iter, tol)
     return _result(d, values, horizons, gamma, n_iter, conv, n_unsupported, match,
                    (float(queried.mean()), float(seen[init].mean())), "tabular")
@@ -347,9 +408,8 @@ def fqe(
     not_done = (~d.terminated).astype(np.float64)
     support = _tree_support(leaf, (d.actions, a_next, a_init), n_cells, not_done > 0)
     horizons = _case_horizons(d, horizon)
-    values, n_iter, conv = _averager_fqe(
-        *(_indicator(c, n_cells) for c in leaf), d.reward, not_done, gamma, horizons,
-        max_iter, tol)
+    values, n_iter, conv = _averager_fqe(*leaf, d.reward, not_done, gamma, horizons,
+                                         max_iter, tol)
     return _result(d, values, horizons, gamma, n_iter, conv, 0, match, support,
                    partition.method)
 
