@@ -3,7 +3,9 @@ start costliest first.
 
 * ``StageRunner`` passes ``attempt=<stage key>`` to a stage function that takes it (``""``
   under ``force``), as an option: the key does not change.
-* ``run_parallel`` starts the stages in decreasing ``cost`` (ties in the given order).
+* ``run_parallel`` starts the stages in decreasing ``cost`` (ties in the given order), and
+  its progress is the cost-weighted fraction of their work done, reported from worker
+  processes too.
 * A training stage killed mid-way (its run folders hold checkpoints and the attempt file of
   the same key) resumes from the checkpoints and ends with the metrics of an uninterrupted
   run; under another key it starts afresh, and so does a run whose checkpoint cannot be
@@ -44,6 +46,49 @@ def test_parallel_stages_start_costliest_first(tmp_path):
               for n, c in (("a", 1.0), ("b", 5.0), ("c", 0.0), ("d", 5.0))]
     StageRunner(tmp_path / "out").run_parallel(stages)
     assert [x["name"] for x in _lines(log)] == ["b", "d", "a", "c"]
+
+
+def halves(name: str, steps: int, progress=None) -> dict:
+    """A stage that reports ``progress(k, steps)`` for k = 1 .. steps."""
+    for k in range(1, steps + 1):
+        if progress is not None:
+            progress(k, steps)
+    return {"name": name}
+
+
+def test_parallel_progress_is_the_cost_weighted_fraction_done(tmp_path, monkeypatch):
+    """Two stages of costs 3 and 1 report their progress in halves (every report passes:
+    no throttling). With one worker the heavier runs first: after its first half the bar
+    is 2 x (3 x 0.5) / 4 = 0.75 of its 2 stages, after it 1.5, after the light one's half
+    1.75 and at the end exactly 2. A stage of no cost among costed ones weighs their mean."""
+    import vdmadrl.stages as stages
+
+    monkeypatch.setattr(stages, "REPORT_EVERY_S", 0.0)
+    seen: list[tuple[str, float, int]] = []
+    runner = StageRunner(tmp_path / "out", progress=lambda *a: seen.append(a))
+    runner.run_parallel([Stage("light", halves, {"name": "light", "steps": 2}, [], cost=1.0),
+                         Stage("heavy", halves, {"name": "heavy", "steps": 2}, [], cost=3.0)],
+                        label="train")
+    assert [round(d, 9) for _, d, _ in seen] == [0.75, 1.5, 1.5, 1.75, 2.0, 2.0, 2.0]
+    assert {(label, total) for label, _, total in seen} == {("train", 2)}
+    seen.clear()
+    StageRunner(tmp_path / "out2", progress=lambda *a: seen.append(a)).run_parallel(
+        [Stage("costed", halves, {"name": "a", "steps": 1}, [], cost=2.0),
+         Stage("free", halves, {"name": "b", "steps": 1}, [])])
+    assert [round(d, 9) for _, d, _ in seen] == [1.0, 1.0, 2.0, 2.0, 2.0]
+
+
+def test_worker_processes_report_their_progress(tmp_path):
+    """Through the process pool, each stage's last report (done = total) reaches this
+    process, throttled reports come in order, and the bar ends at the number of stages."""
+    seen: list[tuple[str, float, int]] = []
+    runner = StageRunner(tmp_path / "out", n_workers=2, progress=lambda *a: seen.append(a))
+    facts = runner.run_parallel([Stage(n, halves, {"name": n, "steps": 3}, [], cost=1.0)
+                                 for n in ("a", "b", "c")])
+    assert {f["name"] for f in facts.values()} == {"a", "b", "c"}
+    done = [d for _, d, _ in seen]
+    assert done == sorted(done) and done[-1] == 3 and len(done) >= 3
+    assert all(0 < d <= 3 for d in done)
 
 
 def test_a_stage_is_told_its_key_unless_forced(tmp_path):
@@ -250,7 +295,7 @@ def test_the_runner_resumes_a_training_stage_it_started(tmp_path, data_and_sim, 
                   [o / "model.pt" for o in outs])
     real = commands.train_runs_stacked
     monkeypatch.setattr(commands, "train_runs_stacked",
-                        lambda *a, **k: real(*a, progress=_kill_after(49), **k))
+                        lambda *a, **k: real(*a, **{**k, "progress": _kill_after(49)}))
     with pytest.raises(_Killed):
         StageRunner(tmp_path / "root").run(stage)
     assert not (tmp_path / "root" / ".stamps" / "train-vdn-offline.json").exists()

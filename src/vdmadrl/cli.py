@@ -464,12 +464,15 @@ def reproduce_cmd(
     bars: dict = {}
     from tqdm.auto import tqdm
 
-    def progress(stage: str, done: int, total: int) -> None:
+    def progress(stage: str, done: float, total: int) -> None:
+        # the parallel stages (patient models, train, evaluate) move by the cost-weighted
+        # fraction of their work done, so a bar over hour-long stages shows tenths
         bar = bars.get(stage)
         if bar is None:
-            unit = {"compare": "model", "patient": "stage", "train": "run", "evaluate": "run"}.get(stage.split()[0], "case")
+            unit = {"compare": "model", "patient": "stage", "train": "stage",
+                    "evaluate": "stage"}.get(stage.split()[0], "case")
             bar = bars[stage] = tqdm(total=total, desc=stage, unit=unit, dynamic_ncols=True)
-        bar.n = done
+        bar.n = int(done) if float(done).is_integer() else round(done, 1)
         bar.refresh()
         if done >= total:
             bar.close()

@@ -168,9 +168,14 @@ def _train_resumable(outs: Sequence[Path], attempt: str, train: Callable[[bool],
         return train(True), {}
 
 
+def _two_args(progress: Callable[[int, int], None] | None):
+    """A stage's ``progress(done, total)`` as training's ``progress(done, total, info)``."""
+    return None if progress is None else (lambda done, total, _info: progress(done, total))
+
+
 def train_stage(data: Path, sim_dir: Path, out: Path, *, mixer: str, mode: str, seed: int,
                 replicate: int, config, batch_cases: int, variant: str = "",
-                attempt: str = "") -> dict:
+                attempt: str = "", progress: Callable[[int, int], None] | None = None) -> dict:
     """One training run (`vdmadrl train`) from scratch, or resumed from its checkpoint when an
     attempt under the same stage key ``attempt`` was interrupted (:func:`_train_resumable`);
     a stale folder of other settings is removed first."""
@@ -178,14 +183,16 @@ def train_stage(data: Path, sim_dir: Path, out: Path, *, mixer: str, mode: str, 
 
     res, resumed = _train_resumable([out], attempt, lambda resume: train_run(
         data, sim_dir, out, mixer=mixer, mode=mode, seed=seed, config=config,
-        batch_cases=batch_cases, replicate=replicate, variant=variant, resume=resume))
+        batch_cases=batch_cases, replicate=replicate, variant=variant, resume=resume,
+        progress=_two_args(progress)))
     return {"n_updates": int(res.n_updates), "env_steps": int(res.env_steps), "out": str(out),
             **resumed}
 
 
 def stacked_train_stage(data: Path, sim_dir: Path, outs: Sequence[Path], *, mixer: str,
                         mode: str, seeds: Sequence[int], replicates: Sequence[int], config,
-                        batch_cases: int, variant: str = "", attempt: str = "") -> dict:
+                        batch_cases: int, variant: str = "", attempt: str = "",
+                        progress: Callable[[int, int], None] | None = None) -> dict:
     """The replicates of one mixer x mode trained as one stacked model (`reproduce`'s
     ``stack_runs``; :func:`vdmadrl.commands.train_runs_stacked`), each in its own folder,
     from scratch or resumed as :func:`train_stage`; the facts are the runs' mean budget and
@@ -194,7 +201,8 @@ def stacked_train_stage(data: Path, sim_dir: Path, outs: Sequence[Path], *, mixe
 
     res, resumed = _train_resumable(outs, attempt, lambda resume: train_runs_stacked(
         data, sim_dir, outs, mixer=mixer, mode=mode, seeds=seeds, config=config,
-        batch_cases=batch_cases, replicates=replicates, variant=variant, resume=resume))
+        batch_cases=batch_cases, replicates=replicates, variant=variant, resume=resume,
+        progress=_two_args(progress)))
     runs = [{"n_updates": int(r.n_updates), "env_steps": int(r.env_steps), "out": str(o)}
             for r, o in zip(res, outs, strict=True)]
     return {"n_updates": sum(r["n_updates"] for r in runs) / len(runs),

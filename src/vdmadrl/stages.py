@@ -16,7 +16,10 @@ an option), so that it can recognise its own interrupted work: the training stag
 runs killed mid-way from their checkpoints when the folder was started under the same key,
 and start afresh otherwise. :meth:`StageRunner.run_parallel` starts the stages with the
 largest ``cost`` first (longest-processing-time order), so that a long stage does not start
-last and leave the other workers idle at the end.
+last and leave the other workers idle at the end. Its progress is the cost-weighted fraction
+of the work done, from the progress the stages report as they run (in worker processes too,
+through a queue), so that a bar over stages of an hour each moves, and its time estimate
+weighs a long stage as long; on Ray it counts finished stages only.
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ __all__ = ["EXECUTORS", "Stage", "StageRunner", "plain", "run_jobs", "stable_has
 EXECUTORS: tuple[str, ...] = ("process", "ray")
 """Where parallel stages run: a local process pool, or Ray (the ``ray`` extra)."""
 
-Progress = Callable[[str, int, int], None]
+Progress = Callable[[str, float, int], None]
 """``progress(stage label, done, total)``."""
 
 
@@ -98,7 +101,7 @@ class Stage:
     Attributes:
         name: unique stage name (also the stamp's file name), e.g. ``"prepare-general"``.
         fn: a top-level function; called as ``fn(**kwargs)`` (plus ``progress=`` when it
-            has that parameter and runs in this process); returns a dict of facts for the
+            has that parameter: ``progress(done, total)``); returns a dict of facts for the
             report, or None.
         kwargs: its inputs (paths, configs, seeds); all of them go into the stamp's key.
         outputs: files or folders that must exist for the stage to count as done.
@@ -215,66 +218,138 @@ class StageRunner:
                       key=lambda s: -s.cost)
         for s in todo:
             self._stamp(s.name).unlink(missing_ok=True)
-        done = 0
+        # progress: len(todo) x the cost-weighted fraction of the work done
+        positive = [s.cost for s in todo if s.cost > 0]
+        unknown = sum(positive) / len(positive) if positive else 1.0  # a stage without a cost
+        weight = {s.name: s.cost if s.cost > 0 else unknown for s in todo}
+        total_weight = sum(weight.values()) or 1.0
+        frac = dict.fromkeys(weight, 0.0)
+        done = 0.0
+
+        def show() -> None:
+            if self.progress:
+                self.progress(label, done, len(todo))
+
+        def report(stage: Stage, n: int, total: int) -> None:
+            nonlocal done
+            if total <= 0 or stage.name not in frac:
+                return
+            f = min(max(n / total, 0.0), 1.0)
+            done += len(todo) * weight[stage.name] * (f - frac[stage.name]) / total_weight
+            frac[stage.name] = f
+            show()
 
         def finished(stage: Stage, facts: dict, seconds: float) -> None:
             nonlocal done
             self._record(stage, keys[stage.name], facts, seconds)
-            done += 1
-            if self.progress:
-                self.progress(label, done, len(todo))
+            report(stage, 1, 1)
+            if all(f >= 1.0 for f in frac.values()):
+                done = len(todo)  # exact at the end, whatever the rounding
+                show()
 
         t0 = time.perf_counter()
         run_jobs([s.with_attempt("" if self.force else keys[s.name]) for s in todo], finished,
-                 executor=self.executor, n_workers=self.n_workers)
+                 executor=self.executor, n_workers=self.n_workers,
+                 report=report if self.progress else None)
         if todo:
             self.timings[f"{label} (wall, {len(todo)} stages)"] = time.perf_counter() - t0
         return {s.name: self.facts[s.name] for s in stages}
 
 
-def _timed_call(stage: Stage, worker: bool = False) -> tuple[dict, float]:
+REPORT_EVERY_S = 2.0
+"""The least seconds between two progress reports of one stage (its last one always goes)."""
+
+
+class _Throttled:
+    """``progress(done, total)`` of one stage, passed on to ``sink(name, done, total)`` at
+    most every :data:`REPORT_EVERY_S` seconds, and always when done reaches total."""
+
+    def __init__(self, name: str, sink: Callable[[str, int, int], None]) -> None:
+        self.name, self.sink, self.last = name, sink, -float("inf")
+
+    def __call__(self, done: int, total: int) -> None:
+        now = time.monotonic()
+        if done >= total or now - self.last >= REPORT_EVERY_S:
+            self.last = now
+            self.sink(self.name, int(done), int(total))
+
+
+def _timed_call(stage: Stage, worker: bool = False, queue: Any = None,
+                report: Callable[[str, int, int], None] | None = None) -> tuple[dict, float]:
     """Run a stage: its facts and its seconds (picklable: a top-level function). In a worker
-    process torch runs one thread: the parallelism is the workers, one per core."""
+    process torch runs one thread: the parallelism is the workers, one per core. Its
+    progress goes to ``queue`` (as ``(name, done, total)``, from a worker) or to ``report``
+    (in this process), throttled (:class:`_Throttled`)."""
     if worker:
         import torch
 
         torch.set_num_threads(1)
+    sink = (lambda *msg: queue.put(msg)) if queue is not None else report
     t0 = time.perf_counter()
-    facts = stage.call()
+    facts = stage.call(_Throttled(stage.name, sink) if sink is not None else None)
     return facts, time.perf_counter() - t0
 
 
 def run_jobs(stages: Sequence[Stage], finished: Callable[[Stage, dict, float], None], *,
-             executor: str = "process", n_workers: int = 1) -> None:
+             executor: str = "process", n_workers: int = 1,
+             report: Callable[[Stage, int, int], None] | None = None) -> None:
     """Run stages in parallel processes or on Ray; ``finished(stage, facts, seconds)`` is
-    called in this process as each one ends. ``n_workers == 1`` runs them here, in order.
-    When a stage fails, the stages not yet started are cancelled, the running ones finish
-    (and are recorded), then its error is raised."""
+    called in this process as each one ends, and ``report(stage, done, total)`` with the
+    progress the running stages report (not on Ray). ``n_workers == 1`` runs them here, in
+    order. When a stage fails, the stages not yet started are cancelled, the running ones
+    finish (and are recorded), then its error is raised."""
     if not stages:
         return
     if executor == "ray":
         _run_ray(stages, finished, n_workers)
         return
+    by_name = {s.name: s for s in stages}
+
+    def relay(name: str, done: int, total: int) -> None:
+        if report is not None:
+            report(by_name[name], done, total)
+
     if n_workers <= 1:
         for s in stages:
-            finished(s, *_timed_call(s))
+            finished(s, *_timed_call(s, report=relay if report is not None else None))
         return
     import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    import queue as queue_mod
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    ctx = mp.get_context("spawn")
+    manager = ctx.Manager() if report is not None else None
+    progress_queue = manager.Queue() if manager is not None else None
+
+    def drain() -> None:
+        while progress_queue is not None:
+            try:
+                relay(*progress_queue.get_nowait())
+            except queue_mod.Empty:
+                return
 
     error: BaseException | None = None
-    with ProcessPoolExecutor(max_workers=n_workers, mp_context=mp.get_context("spawn")) as pool:
-        futures = {pool.submit(_timed_call, s, True): s for s in stages}
-        for fut in as_completed(futures):
-            if fut.cancelled():
-                continue
-            if fut.exception() is not None:  # the stages not yet started are not started; the
-                if error is None:            # running ones finish and are recorded
-                    error = fut.exception()
-                    for other in futures:
-                        other.cancel()
-                continue
-            finished(futures[fut], *fut.result())
+    try:
+        with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx) as pool:
+            futures = {pool.submit(_timed_call, s, True, progress_queue): s for s in stages}
+            pending = set(futures)
+            while pending:
+                ready, pending = wait(pending, timeout=0.5 if manager else None,
+                                      return_when=FIRST_COMPLETED)
+                drain()
+                for fut in ready:
+                    if fut.cancelled():
+                        continue
+                    if fut.exception() is not None:  # the stages not yet started are not
+                        if error is None:            # started; the running ones finish and
+                            error = fut.exception()  # are recorded
+                            for other in futures:
+                                other.cancel()
+                        continue
+                    finished(futures[fut], *fut.result())
+    finally:
+        if manager is not None:
+            manager.shutdown()
     if error is not None:
         raise error
 
