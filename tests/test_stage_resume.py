@@ -60,33 +60,37 @@ def test_parallel_progress_is_the_cost_weighted_fraction_done(tmp_path, monkeypa
     """Two stages of costs 3 and 1 report their progress in halves (every report passes:
     no throttling). With one worker the heavier runs first: after its first half the bar
     is 2 x (3 x 0.5) / 4 = 0.75 of its 2 stages, after it 1.5, after the light one's half
-    1.75 and at the end exactly 2. A stage of no cost among costed ones weighs their mean."""
+    1.75 and at the end exactly 2. A stage of no cost among costed ones weighs their mean.
+    A stage's first report is taken as work found done (a resumed stage's), 0.75 and then
+    0.25 more: the bar's initial value, out of its rate."""
     import vdmadrl.stages as stages
 
     monkeypatch.setattr(stages, "REPORT_EVERY_S", 0.0)
-    seen: list[tuple[str, float, int]] = []
+    seen: list[tuple[str, float, int, float]] = []
     runner = StageRunner(tmp_path / "out", progress=lambda *a: seen.append(a))
     runner.run_parallel([Stage("light", halves, {"name": "light", "steps": 2}, [], cost=1.0),
                          Stage("heavy", halves, {"name": "heavy", "steps": 2}, [], cost=3.0)],
                         label="train")
-    assert [round(d, 9) for _, d, _ in seen] == [0.75, 1.5, 1.5, 1.75, 2.0, 2.0, 2.0]
-    assert {(label, total) for label, _, total in seen} == {("train", 2)}
+    assert [round(d, 9) for _, d, _, _ in seen] == [0.75, 1.5, 1.5, 1.75, 2.0, 2.0, 2.0]
+    assert {(label, total) for label, _, total, _ in seen} == {("train", 2)}
+    # each stage's first report counts as found done (here: the first halves)
+    assert [round(r, 9) for *_, r in seen] == [0.75] * 3 + [1.0] * 4
     seen.clear()
     StageRunner(tmp_path / "out2", progress=lambda *a: seen.append(a)).run_parallel(
         [Stage("costed", halves, {"name": "a", "steps": 1}, [], cost=2.0),
          Stage("free", halves, {"name": "b", "steps": 1}, [])])
-    assert [round(d, 9) for _, d, _ in seen] == [1.0, 1.0, 2.0, 2.0, 2.0]
+    assert [round(d, 9) for _, d, _, _ in seen] == [1.0, 1.0, 2.0, 2.0, 2.0]
 
 
 def test_worker_processes_report_their_progress(tmp_path):
     """Through the process pool, each stage's last report (done = total) reaches this
     process, throttled reports come in order, and the bar ends at the number of stages."""
-    seen: list[tuple[str, float, int]] = []
+    seen: list[tuple[str, float, int, float]] = []
     runner = StageRunner(tmp_path / "out", n_workers=2, progress=lambda *a: seen.append(a))
     facts = runner.run_parallel([Stage(n, halves, {"name": n, "steps": 3}, [], cost=1.0)
                                  for n in ("a", "b", "c")])
     assert {f["name"] for f in facts.values()} == {"a", "b", "c"}
-    done = [d for _, d, _ in seen]
+    done = [d for _, d, _, _ in seen]
     assert done == sorted(done) and done[-1] == 3 and len(done) >= 3
     assert all(0 < d <= 3 for d in done)
 

@@ -464,15 +464,17 @@ def reproduce_cmd(
     bars: dict = {}
     from tqdm.auto import tqdm
 
-    def progress(stage: str, done: float, total: int) -> None:
+    def progress(stage: str, done: float, total: int, resumed: float = 0.0) -> None:
         # the parallel stages (patient models, train, evaluate) move by the cost-weighted
-        # fraction of their work done, so a bar over hour-long stages shows tenths
+        # fraction of their work done, so a bar over hour-long stages shows tenths; the work
+        # resumed stages had done before is the bar's initial value, out of its rate
         bar = bars.get(stage)
         if bar is None:
             unit = {"compare": "model", "patient": "stage", "train": "stage",
                     "evaluate": "stage"}.get(stage.split()[0], "case")
             bar = bars[stage] = tqdm(total=total, desc=stage, unit=unit, dynamic_ncols=True)
         bar.n = int(done) if float(done).is_integer() else round(done, 1)
+        bar.initial = min(resumed, done)
         bar.refresh()
         if done >= total:
             bar.close()

@@ -43,7 +43,7 @@ __all__ = ["EXECUTORS", "Stage", "StageRunner", "plain", "run_jobs", "stable_has
 EXECUTORS: tuple[str, ...] = ("process", "ray")
 """Where parallel stages run: a local process pool, or Ray (the ``ray`` extra)."""
 
-Progress = Callable[[str, float, int], None]
+Progress = Callable[..., None]
 """``progress(stage label, done, total)``."""
 
 
@@ -144,7 +144,9 @@ class StageRunner:
         force: rerun every stage even when current.
         executor: ``"process"`` or ``"ray"`` for :meth:`run_parallel`.
         n_workers: parallel workers (1: run in this process, one after another).
-        progress: ``progress(label, done, total)`` for long stages.
+        progress: ``progress(label, done, total)`` for long stages; :meth:`run_parallel`
+            passes a fourth argument, the part of ``done`` that resumed stages had done
+            before this invocation (for a bar's time estimate).
     """
 
     root: Path
@@ -223,19 +225,22 @@ class StageRunner:
         unknown = sum(positive) / len(positive) if positive else 1.0  # a stage without a cost
         weight = {s.name: s.cost if s.cost > 0 else unknown for s in todo}
         total_weight = sum(weight.values()) or 1.0
-        frac = dict.fromkeys(weight, 0.0)
-        done = 0.0
+        frac: dict[str, float] = {}
+        done = resumed = 0.0  # resumed: what the stages' first reports found done already
 
         def show() -> None:
             if self.progress:
-                self.progress(label, done, len(todo))
+                self.progress(label, done, len(todo), resumed)
 
         def report(stage: Stage, n: int, total: int) -> None:
-            nonlocal done
-            if total <= 0 or stage.name not in frac:
+            nonlocal done, resumed
+            if total <= 0 or stage.name not in weight:
                 return
             f = min(max(n / total, 0.0), 1.0)
-            done += len(todo) * weight[stage.name] * (f - frac[stage.name]) / total_weight
+            step = len(todo) * weight[stage.name] * (f - frac.get(stage.name, 0.0)) / total_weight
+            if stage.name not in frac:  # a resumed stage's work before this invocation (a
+                resumed += step          # fresh stage's first report is a step or two)
+            done += step
             frac[stage.name] = f
             show()
 
@@ -243,7 +248,7 @@ class StageRunner:
             nonlocal done
             self._record(stage, keys[stage.name], facts, seconds)
             report(stage, 1, 1)
-            if all(f >= 1.0 for f in frac.values()):
+            if len(frac) == len(todo) and all(f >= 1.0 for f in frac.values()):
                 done = len(todo)  # exact at the end, whatever the rounding
                 show()
 
