@@ -104,11 +104,12 @@ def main() -> None:
                                            part.n_cells))
     wk, ck, res = _time(lambda: fqe(tr, policy, partition=part))
     diff = float(np.max(np.abs(res.values - ref) / np.abs(ref)))
+    same = bool(np.array_equal(res.values, ref, equal_nan=True))
     print(f"{'side':<8} {'s per policy':>13} {'ms per backup':>14}   (process CPU s)")
     print(f"{'sparse':<8} {ws:>13.2f} {1e3 * ws / n_backups:>14.2f}   ({cs:.2f})")
     print(f"{'kernel':<8} {wk:>13.2f} {1e3 * wk / n_backups:>14.2f}   ({ck:.2f}; the whole "
           f"fqe call, leaf lookups included)")
-    print(f"ratio {ws / wk:.1f}x; largest relative difference of the values {diff:.1e}")
+    print(f"ratio {ws / wk:.1f}x; values {'bit for bit the same' if same else f'differ by {diff:.1e} at most'}")
 
 
 if __name__ == "__main__":
