@@ -155,6 +155,16 @@ def test_refuses_to_overwrite_and_checks_config_on_resume(tmp_path, clinician_se
     other = TrainConfig(**{**cfg.__dict__, "seed": 99})
     with pytest.raises(ResumeError, match=r"config\.json differs"):
         run_training(other, tmp_path, transitions=ts, n_actions=3, resume=True)
+    # a config.json written before an option existed (the option at its default) resumes;
+    # one with a field this code does not know does not
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert saved.pop("value_check_cases") == TrainConfig().value_check_cases
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    run_training(cfg, tmp_path, transitions=ts, n_actions=3, resume=True)
+    assert "value_check_cases" in json.loads((tmp_path / "config.json").read_text())
+    (tmp_path / "config.json").write_text(json.dumps({**saved, "from_the_future": 1}))
+    with pytest.raises(ResumeError, match=r"config\.json differs"):
+        run_training(cfg, tmp_path, transitions=ts, n_actions=3, resume=True)
     with pytest.raises(ValueError, match="needs env"):
         run_training(online_config(), tmp_path / "x")
 

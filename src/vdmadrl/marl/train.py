@@ -44,7 +44,7 @@ import numpy as np
 
 from vdmadrl.io import damaged, load_torch, read_json, save_torch, write_json, write_text
 from vdmadrl.marl.buffer import TransitionSet
-from vdmadrl.marl.config import TrainConfig, config_to_dict
+from vdmadrl.marl.config import TrainConfig, config_from_dict, config_to_dict
 from vdmadrl.marl.learner import Learner
 from vdmadrl.marl.offline import train_offline
 from vdmadrl.marl.online import BatchedEnv, OnlineGenerators, OnlineState, train_online
@@ -149,7 +149,7 @@ def _is_number(value: str) -> bool:
 
 class ResumeError(ValueError):
     """A run folder that this code cannot resume: its ``config.json`` is missing, damaged or
-    differs from the run's config (other settings, or older code that wrote other fields), or
+    differs from the run's config (other settings, or a field this code does not know), or
     its checkpoint is damaged, of another format or of other dimensions. `reproduce` trains
     such a run afresh; `vdmadrl train --resume` reports it."""
 
@@ -159,10 +159,14 @@ def unresumable(path: Path, cause: BaseException | str) -> ResumeError:
     return ResumeError(str(damaged(path, "vdmadrl checkpoint", cause)))
 
 
-def _open_run_folder(out: Path, cfg_dict: dict[str, Any], dims: dict[str, int], resume: bool,
+def _open_run_folder(out: Path, config: TrainConfig, dims: dict[str, int], resume: bool,
                      logs: tuple[str, ...]) -> dict[str, Any] | None:
     """Check a run folder ``out`` and write its ``config.json``; returns the checkpoint to
     resume from (``resume`` and one exists), else None after removing the old ``logs``.
+
+    The saved config must be ``config``: read back with the defaults of the fields it lacks
+    (an option added since it was written, at its default, does not stop a resume; the
+    stage keys of :mod:`vdmadrl.stages` follow the same rule).
 
     Raises:
         ResumeError: the folder's run cannot be resumed (see the class).
@@ -175,7 +179,12 @@ def _open_run_folder(out: Path, cfg_dict: dict[str, Any], dims: dict[str, int], 
             saved = read_json(out / CONFIG_FILE, what="run config")
         except (FileNotFoundError, ValueError) as exc:
             raise ResumeError(f"cannot resume {out}: {exc}") from None
-        if saved != cfg_dict:
+        try:
+            same = (_json_roundtrip(config_to_dict(config_from_dict(TrainConfig, saved)))
+                    == _json_roundtrip(config_to_dict(config)))
+        except (TypeError, ValueError):  # a field this code does not know
+            same = False
+        if not same:
             raise ResumeError(f"cannot resume {out}: its config.json differs from this config")
         checkpoint = _load_checkpoint(ckpt_path, dims)
     elif not resume and (ckpt_path.exists() or (out / METRICS_FILE).exists()):
@@ -183,7 +192,7 @@ def _open_run_folder(out: Path, cfg_dict: dict[str, Any], dims: dict[str, int], 
     else:
         for name in logs:
             (out / name).unlink(missing_ok=True)
-    write_json(out / CONFIG_FILE, cfg_dict, indent=2)
+    write_json(out / CONFIG_FILE, _json_roundtrip(config_to_dict(config)), indent=2)
     return checkpoint
 
 
@@ -236,7 +245,6 @@ def run_training(config: TrainConfig, out_dir: str | Path, *, env: BatchedEnv | 
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    cfg_dict = _json_roundtrip(config_to_dict(config))
     ckpt_path = out / CHECKPOINT_FILE
     if config.mode == "online":
         if env is None or case_ids is None:
@@ -263,7 +271,7 @@ def run_training(config: TrainConfig, out_dir: str | Path, *, env: BatchedEnv | 
                 raise ValueError(f"value_env.{name}={getattr(value_env, name)} but the run "
                                  f"has {name}={value}")
 
-    checkpoint = _open_run_folder(out, cfg_dict, dims, resume,
+    checkpoint = _open_run_folder(out, config, dims, resume,
                                   (METRICS_FILE, EPISODES_FILE, VALUE_CHECK_FILE))
 
     learner = make_learner(**dims, config=config.learner, seed=config.seed)

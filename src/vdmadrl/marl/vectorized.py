@@ -52,7 +52,6 @@ from vdmadrl.marl.config import (
     OfflineConfig,
     OnlineConfig,
     TrainConfig,
-    config_to_dict,
 )
 from vdmadrl.marl.learner import Learner, bcq_behaviour_loss, bcq_support, masked_q
 from vdmadrl.marl.online import (
@@ -71,7 +70,6 @@ from vdmadrl.marl.train import (
     Progress,
     TrainResult,
     _CsvLog,
-    _json_roundtrip,
     _open_run_folder,
     _tensorboard,
     unresumable,
@@ -746,9 +744,8 @@ class _RunFiles:
         self.config, self.dims = config, dims
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
-        cfg_dict = _json_roundtrip(config_to_dict(config))
         self.ckpt_path = self.out / CHECKPOINT_FILE
-        self.checkpoint = _open_run_folder(self.out, cfg_dict, dims, resume,
+        self.checkpoint = _open_run_folder(self.out, config, dims, resume,
                                            (METRICS_FILE, EPISODES_FILE))
         self.generators = OnlineGenerators.from_seed(config.seed)
         self.buffer = ReplayBuffer(config.online.buffer_capacity, dims["state_dim"],
