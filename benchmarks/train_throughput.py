@@ -41,6 +41,15 @@ the plain float32 step in the same run (ratio > 1: faster), at R runs:
 Neither is an option of the learner: the figures say whether one should be.
 
     .venv/bin/python benchmarks/train_throughput.py --overheads 5 --mixers vdn,cw_qmix,qplex
+
+``--denormals RUN[,RUN...]`` measures ``TrainConfig.flush_denormal`` on trained learners: each
+online run folder's ``checkpoint.pt`` (learner, optimizer state and replay buffer) is loaded,
+and the same minibatches from its buffer are replayed from copies of that state with IEEE
+denormals and with them flushed to zero (alternately, twice each), one learner, one thread.
+It prints the fraction of the optimizer state that is denormal, updates/s both ways with the
+ratio, and how far the two copies' parameters are apart after those updates.
+
+    .venv/bin/python benchmarks/train_throughput.py --denormals runs/general/cw_qmix-online-s0
 """
 
 from __future__ import annotations
@@ -251,6 +260,69 @@ def overheads_main(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
+def _denormal_fraction(learner) -> float:
+    state = [v.flatten() for st in learner.optimizer.state.values() for v in st.values()
+             if torch.is_tensor(v) and v.dim() > 0 and v.is_floating_point()]
+    v = torch.cat(state)
+    return float(((v != 0) & (v.abs() < torch.finfo(v.dtype).tiny)).float().mean())
+
+
+def denormals_main(args: argparse.Namespace) -> list[dict]:
+    import copy
+
+    from vdmadrl.io import load_torch, read_json
+    from vdmadrl.marl.config import TrainConfig, config_from_dict
+    from vdmadrl.marl.recurrent import make_learner
+    from vdmadrl.marl.train import flushed_denormals
+
+    print(f"flush_denormal on trained learners | updates/s, wall (CPU) | minibatch "
+          f"{args.batch_size} | torch {torch.__version__}, 1 thread | "
+          f"{platform.processor() or platform.machine()}")
+    print(f"{'run':36s} {'denormal':>8s} {'IEEE':>19s} {'flushed':>19s} {'ratio':>5s} "
+          f"{'max |dparam|':>12s}")
+    rows = []
+    for run in args.denormals.split(","):
+        run = Path(run)
+        config = config_from_dict(TrainConfig, read_json(run / "config.json", what="run config"))
+        ckpt = load_torch(run / "checkpoint.pt")
+        if "buffer" not in ckpt:
+            raise SystemExit(f"{run}: an online run's checkpoint (with its replay buffer) is "
+                             f"needed")
+        dims = ckpt["dims"]
+        learner = make_learner(**dims, config=config.learner, seed=0)
+        learner.load_state_dict(ckpt["learner"])
+        buf = ReplayBuffer(config.online.buffer_capacity, dims["state_dim"], dims["n_agents"])
+        buf.load_state_dict(ckpt["buffer"])
+        rng = np.random.default_rng(0)
+        batches = [buf.sample(args.batch_size, rng) for _ in range(args.denormal_updates)]
+
+        def replay(flush: bool, learner=learner, batches=batches):
+            lc = copy.deepcopy(learner)
+            with flushed_denormals(flush):
+                for b in batches[:10]:  # warm-up
+                    lc.update(b)
+                w0, c0 = time.perf_counter(), time.process_time()
+                for b in batches[10:]:
+                    lc.update(b)
+                w, c = time.perf_counter() - w0, time.process_time() - c0
+            n = len(batches) - 10
+            return n / w, n / max(c, 1e-9), lc
+
+        ieee, flushed = replay(False), replay(True)
+        ieee2, flushed2 = replay(False), replay(True)
+        best_i = max(ieee[:2], ieee2[:2])
+        best_f = max(flushed[:2], flushed2[:2])
+        diff = max(float((a - b).detach().abs().max()) for a, b in
+                   zip(ieee[2].params, flushed[2].params, strict=True))
+        frac = _denormal_fraction(learner)
+        print(f"{str(run)[-36:]:36s} {frac:8.1%} {best_i[0]:8.1f} ({best_i[1]:8.1f}) "
+              f"{best_f[0]:8.1f} ({best_f[1]:8.1f}) {best_f[0] / best_i[0]:5.2f} {diff:12.2e}",
+              flush=True)
+        rows.append({"run": str(run), "denormal": frac, "ieee": best_i, "flushed": best_f,
+                     "max_param_diff": diff})
+    return rows
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--mixers", default=",".join(MIXERS), help="comma-separated registry keys")
@@ -265,7 +337,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
                     help="measure R runs trained as one stacked model vs one after another")
     ap.add_argument("--overheads", default=None, metavar="R",
                     help="the stacked step of R runs under torch.compile and bf16 autocast")
+    ap.add_argument("--denormals", default=None, metavar="RUN,RUN,...",
+                    help="flush_denormal on the learners of trained online runs' checkpoints")
+    ap.add_argument("--denormal-updates", type=int, default=400,
+                    help="minibatches replayed each way (--denormals)")
     args = ap.parse_args(argv)
+    if args.denormals is not None:
+        torch.set_num_threads(1)
+        return denormals_main(args)
     if args.overheads is not None:
         torch.set_num_threads(1)
         return overheads_main(args)

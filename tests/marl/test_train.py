@@ -286,3 +286,29 @@ def test_gru_run_saves_loads_and_checks_its_data(tmp_path, clinician_set):
         **{**cfg.learner.__dict__, "burn_in": 2})})
     with pytest.raises(ValueError, match="burn-in 1"):
         run_training(other, tmp_path / "c", transitions=offline_data(cfg, clinician_set), n_actions=3)
+
+
+def test_flush_denormal_flushes_while_training_only(tmp_path, clinician_set):
+    """``flushed_denormals(True)`` makes 1e-39 (a float32 denormal) times 1 exactly 0, and
+    IEEE arithmetic returns on leaving it. A short run with ``flush_denormal`` (no weight
+    decays into the denormal range in 35 updates) logs the same losses as the run without,
+    and arithmetic after it is IEEE again."""
+    import dataclasses
+
+    import torch
+
+    from vdmadrl.marl.train import flushed_denormals
+
+    tiny = torch.tensor([1e-39], dtype=torch.float32)
+    assert float(tiny * 1.0) > 0
+    with flushed_denormals(True):
+        assert float(tiny * 1.0) == 0.0
+    assert float(tiny * 1.0) > 0
+    ts, _ = clinician_set
+    cfg = offline_config("vdn")
+    run_training(cfg, tmp_path / "ieee", transitions=ts, n_actions=3)
+    run_training(dataclasses.replace(cfg, flush_denormal=True), tmp_path / "flushed",
+                 transitions=ts, n_actions=3)
+    assert float(tiny * 1.0) > 0
+    assert read_csv(tmp_path / "ieee" / "metrics.csv") == read_csv(
+        tmp_path / "flushed" / "metrics.csv")

@@ -348,6 +348,15 @@ class TrainConfig:
     0 (default): never."""
     value_check_cases: int = 8
     """Training cases of the value check: the first ones by case id (a fixed set)."""
+    flush_denormal: bool = False
+    """Train with the CPU's denormal numbers flushed to zero (``torch.set_flush_denormal``)
+    in the training thread. Adam's moment estimates of weights whose gradient stays zero
+    decay through the denormal range, where each operation costs ~100 cycles: in the paper
+    preset's trained learners 22-37 % of the optimizer state is denormal, and flushing makes
+    an update 1.34x (QPLEX) to 1.50x (CW-QMIX) faster (``benchmarks/train_throughput.py
+    --denormals``), the parameters after 390 updates equal to the bit there. Values below
+    ~1.2e-38 become 0, so a run is not guaranteed to be the run without it. False (the
+    default): IEEE arithmetic, as the published numbers."""
 
     def __post_init__(self) -> None:
         if self.mode not in ("online", "offline"):

@@ -30,12 +30,13 @@ torch files are written atomically (:mod:`vdmadrl.io`); a damaged ``checkpoint.p
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import io
 import json
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -209,6 +210,22 @@ def _load_checkpoint(path: Path, dims: dict[str, int]) -> dict[str, Any]:
     return ckpt
 
 
+@contextlib.contextmanager
+def flushed_denormals(on: bool) -> Iterator[None]:
+    """Denormal floats flushed to zero in this thread while inside, when ``on``
+    (:attr:`~vdmadrl.marl.config.TrainConfig.flush_denormal`); IEEE arithmetic again after."""
+    if not on:
+        yield
+        return
+    import torch
+
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
+
+
 def _json_roundtrip(d: dict[str, Any]) -> dict[str, Any]:
     return json.loads(json.dumps(d))
 
@@ -350,13 +367,16 @@ def run_training(config: TrainConfig, out_dir: str | Path, *, env: BatchedEnv | 
                                                   "mean_return": float(np.mean(
                                                       [e["return"] for e in episodes]))})
 
-            online_state = train_online(env, learner, np.asarray(case_ids), config.online,
-                                        generators=generators, buffer=buffer, state=online_state,
-                                        on_update=on_update, on_round=on_round)
+            with flushed_denormals(config.flush_denormal):
+                online_state = train_online(env, learner, np.asarray(case_ids), config.online,
+                                            generators=generators, buffer=buffer,
+                                            state=online_state, on_update=on_update,
+                                            on_round=on_round)
         else:
             assert transitions is not None
-            train_offline(transitions, learner, config.offline, rng=generators.replay,
-                          on_update=on_update)
+            with flushed_denormals(config.flush_denormal):
+                train_offline(transitions, learner, config.offline, rng=generators.replay,
+                              on_update=on_update)
         save_checkpoint()
         learner.save(out / MODEL_FILE)
     finally:

@@ -72,6 +72,7 @@ from vdmadrl.marl.train import (
     _CsvLog,
     _open_run_folder,
     _tensorboard,
+    flushed_denormals,
     unresumable,
 )
 
@@ -870,11 +871,12 @@ def run_training_stacked(configs: Sequence[TrainConfig], out_dirs: Sequence[str 
                               "env_steps": st.env_steps,
                               "mean_return": float(np.mean([e["return"] for e in episodes]))})
 
-            train_online_stacked(env, stacked, np.asarray(case_ids), cfg0.online,
-                                 generators=[f.generators for f in files],
-                                 buffers=[f.buffer for f in files],
-                                 states=[f.online_state for f in files],
-                                 on_update=on_update_online, on_round=on_round)
+            with flushed_denormals(cfg0.flush_denormal):
+                train_online_stacked(env, stacked, np.asarray(case_ids), cfg0.online,
+                                     generators=[f.generators for f in files],
+                                     buffers=[f.buffer for f in files],
+                                     states=[f.online_state for f in files],
+                                     on_update=on_update_online, on_round=on_round)
         else:
             assert transitions is not None
             total = cfg0.offline.n_updates * len(files)
@@ -887,9 +889,10 @@ def run_training_stacked(configs: Sequence[TrainConfig], out_dirs: Sequence[str 
                 if progress is not None:
                     progress(int(stacked.n_updates.sum()), total, {"run": run, **row})
 
-            train_offline_stacked(transitions, stacked, cfg0.offline,
-                                  rngs=[f.generators.replay for f in files],
-                                  on_update=on_update_offline)
+            with flushed_denormals(cfg0.flush_denormal):
+                train_offline_stacked(transitions, stacked, cfg0.offline,
+                                      rngs=[f.generators.replay for f in files],
+                                      on_update=on_update_offline)
         results = []
         for i, f in enumerate(files):
             f.save_checkpoint(stacked, i)
