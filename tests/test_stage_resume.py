@@ -62,7 +62,8 @@ def test_parallel_progress_is_the_cost_weighted_fraction_done(tmp_path, monkeypa
     is 2 x (3 x 0.5) / 4 = 0.75 of its 2 stages, after it 1.5, after the light one's half
     1.75 and at the end exactly 2. A stage of no cost among costed ones weighs their mean.
     A stage's first report is taken as work found done (a resumed stage's), 0.75 and then
-    0.25 more: the bar's initial value, out of its rate."""
+    0.25 more: the bar's initial value, out of its rate; a stage that reports nothing is
+    done here when it finishes."""
     import vdmadrl.stages as stages
 
     monkeypatch.setattr(stages, "REPORT_EVERY_S", 0.0)
@@ -80,6 +81,10 @@ def test_parallel_progress_is_the_cost_weighted_fraction_done(tmp_path, monkeypa
         [Stage("costed", halves, {"name": "a", "steps": 1}, [], cost=2.0),
          Stage("free", halves, {"name": "b", "steps": 1}, [])])
     assert [round(d, 9) for _, d, _, _ in seen] == [1.0, 1.0, 2.0, 2.0, 2.0]
+    seen.clear()  # stages that report nothing: their work counts as done here, not resumed
+    StageRunner(tmp_path / "out3", progress=lambda *a: seen.append(a)).run_parallel(
+        [Stage(n, record, {"log": str(tmp_path / "log.jsonl"), "name": n}, []) for n in "ab"])
+    assert [(d, r) for _, d, _, r in seen] == [(1.0, 0.0), (2.0, 0.0), (2, 0.0)]
 
 
 def test_worker_processes_report_their_progress(tmp_path):

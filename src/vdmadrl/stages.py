@@ -232,14 +232,14 @@ class StageRunner:
             if self.progress:
                 self.progress(label, done, len(todo), resumed)
 
-        def report(stage: Stage, n: int, total: int) -> None:
+        def report(stage: Stage, n: int, total: int, running: bool = True) -> None:
             nonlocal done, resumed
             if total <= 0 or stage.name not in weight:
                 return
             f = min(max(n / total, 0.0), 1.0)
             step = len(todo) * weight[stage.name] * (f - frac.get(stage.name, 0.0)) / total_weight
-            if stage.name not in frac:  # a resumed stage's work before this invocation (a
-                resumed += step          # fresh stage's first report is a step or two)
+            if running and stage.name not in frac:  # a resumed stage's work before this
+                resumed += step  # invocation (a fresh stage's first report is a step or two)
             done += step
             frac[stage.name] = f
             show()
@@ -247,7 +247,7 @@ class StageRunner:
         def finished(stage: Stage, facts: dict, seconds: float) -> None:
             nonlocal done
             self._record(stage, keys[stage.name], facts, seconds)
-            report(stage, 1, 1)
+            report(stage, 1, 1, running=False)  # a stage that reported nothing ran here
             if len(frac) == len(todo) and all(f >= 1.0 for f in frac.values()):
                 done = len(todo)  # exact at the end, whatever the rounding
                 show()
