@@ -200,11 +200,16 @@ def stacked_updates_per_s(name: str, n_runs: int, args: argparse.Namespace,
     return n_runs * n / w, n_runs * n / max(time.process_time() - c0, 1e-9), warmup_s
 
 
+def _machine() -> str:
+    """The tail of every header: torch's version, its one thread, the CPU."""
+    return f"torch {torch.__version__}, 1 thread | {platform.processor() or platform.machine()}"
+
+
 def stacked_main(args: argparse.Namespace) -> list[dict]:
     sizes = [int(r) for r in args.stacked.split(",")]
     print(f"vdmadrl stacked training throughput | aggregate gradient updates/s of R runs, wall "
-          f"(CPU) | minibatch {args.batch_size} | K={args.levels} | state {STATE_DIM} | torch "
-          f"{torch.__version__}, 1 thread | {platform.processor() or platform.machine()}")
+          f"(CPU) | minibatch {args.batch_size} | K={args.levels} | state {STATE_DIM} | "
+          f"{_machine()}")
     head = f"{'mixer':8s} {'one after another':>19s}"
     for r in sizes:
         head += f" {'stacked R=' + str(r):>19s} {'ratio':>5s}"
@@ -243,8 +248,7 @@ def overheads_main(args: argparse.Namespace) -> list[dict]:
     print(f"one 128 x 256 x 256 product: float32 {matmul_gflops(torch.float32):.0f} GFLOP/s, "
           f"bfloat16 {matmul_gflops(torch.bfloat16):.0f} GFLOP/s (CPU time)")
     print(f"vdmadrl stacked-step overheads | aggregate gradient updates/s of R={r} stacked runs, "
-          f"wall (CPU) | minibatch {args.batch_size} | K={args.levels} | torch "
-          f"{torch.__version__}, 1 thread | {platform.processor() or platform.machine()}")
+          f"wall (CPU) | minibatch {args.batch_size} | K={args.levels} | {_machine()}")
     print(f"{'mixer':8s} {'float32 eager':>19s} {'torch.compile':>19s} {'ratio':>5s} "
           f"{'compile s':>9s} {'bf16 autocast':>19s} {'ratio':>5s}")
     rows = []
@@ -272,12 +276,11 @@ def denormals_main(args: argparse.Namespace) -> list[dict]:
 
     from vdmadrl.io import load_torch, read_json
     from vdmadrl.marl.config import TrainConfig, config_from_dict
-    from vdmadrl.marl.recurrent import make_learner
+    from vdmadrl.marl.recurrent import make_learner, replay_buffer
     from vdmadrl.marl.train import flushed_denormals
 
     print(f"flush_denormal on trained learners | updates/s, wall (CPU) | minibatch "
-          f"{args.batch_size} | torch {torch.__version__}, 1 thread | "
-          f"{platform.processor() or platform.machine()}")
+          f"{args.batch_size} | {_machine()}")
     print(f"{'run':36s} {'denormal':>8s} {'IEEE':>19s} {'flushed':>19s} {'ratio':>5s} "
           f"{'max |dparam|':>12s}")
     rows = []
@@ -291,7 +294,8 @@ def denormals_main(args: argparse.Namespace) -> list[dict]:
         dims = ckpt["dims"]
         learner = make_learner(**dims, config=config.learner, seed=0)
         learner.load_state_dict(ckpt["learner"])
-        buf = ReplayBuffer(config.online.buffer_capacity, dims["state_dim"], dims["n_agents"])
+        buf = replay_buffer(config.learner, config.online.buffer_capacity, dims["state_dim"],
+                            dims["n_agents"])
         buf.load_state_dict(ckpt["buffer"])
         rng = np.random.default_rng(0)
         batches = [buf.sample(args.batch_size, rng) for _ in range(args.denormal_updates)]
@@ -360,8 +364,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     env1, _ = make_env(1, args)
     env_name = "patient-model env" if args.data else "toy env (state padded to 15)"
     print(f"vdmadrl train throughput | {env_name} | K={env1.n_actions} | B={args.batch_cases} "
-          f"| minibatch {args.batch_size} | torch {torch.__version__}, 1 thread | "
-          f"{platform.processor() or platform.machine()}")
+          f"| minibatch {args.batch_size} | {_machine()}")
     print(f"{'mixer':8s} {'env steps/s B=1':>22s} {'env steps/s B=' + str(args.batch_cases):>22s}"
           f" {'ratio':>6s} {'updates/s':>20s} {'ms/update':>9s}")
     rows = []

@@ -173,6 +173,7 @@ def _open_run_folder(out: Path, config: TrainConfig, dims: dict[str, int], resum
         ResumeError: the folder's run cannot be resumed (see the class).
         ValueError: not ``resume`` and ``out`` already holds a run.
     """
+    cfg = _json_roundtrip(config_to_dict(config))
     ckpt_path = out / CHECKPOINT_FILE
     checkpoint = None
     if resume and ckpt_path.exists():
@@ -181,8 +182,7 @@ def _open_run_folder(out: Path, config: TrainConfig, dims: dict[str, int], resum
         except (FileNotFoundError, ValueError) as exc:
             raise ResumeError(f"cannot resume {out}: {exc}") from None
         try:
-            same = (_json_roundtrip(config_to_dict(config_from_dict(TrainConfig, saved)))
-                    == _json_roundtrip(config_to_dict(config)))
+            same = _json_roundtrip(config_to_dict(config_from_dict(TrainConfig, saved))) == cfg
         except (TypeError, ValueError):  # a field this code does not know
             same = False
         if not same:
@@ -193,7 +193,7 @@ def _open_run_folder(out: Path, config: TrainConfig, dims: dict[str, int], resum
     else:
         for name in logs:
             (out / name).unlink(missing_ok=True)
-    write_json(out / CONFIG_FILE, _json_roundtrip(config_to_dict(config)), indent=2)
+    write_json(out / CONFIG_FILE, cfg, indent=2)
     return checkpoint
 
 

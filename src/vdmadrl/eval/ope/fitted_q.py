@@ -102,12 +102,11 @@ def _averager_fqe(
 
     The backups run in :func:`_backups` (numba): each is two passes over the N x M cell
     ids, a scatter-add of the targets into their cells and a gather at the next points,
-    partition by partition so that one partition's cell sums stay in cache. The obvious form, two
-    scipy sparse products per backup, gives the same values to rounding and makes a
-    policy's FQE 3.1x slower at the paper's size (``benchmarks/ope.py``: 17.8 s against
+    partition by partition so that one partition's cell sums stay in cache. The obvious
+    form, two scipy sparse products per backup, gives the same values to rounding and makes
+    a policy's FQE 3.1x slower at the paper's size (``benchmarks/ope.py``: 17.8 s against
     5.7 s at 38,531 transitions, 100 trees, 499 backups).
     """
-    n, m = train_cells.shape
     # renumber the cells that occur (a tree's internal nodes never do) densely, so the
     # means that one backup reads are packed together
     ids = np.concatenate([train_cells.ravel(), next_cells.ravel(), init_cells.ravel()])
