@@ -85,6 +85,8 @@ def test_presets_and_overrides():
     cfg = resolve("paper")
     assert cfg.mixers == paper_mixers() and cfg.modes == ("online", "offline") and len(cfg.seeds) == 5
     assert cfg.stack_runs and (cfg.cases_of("general"), cfg.cases_of("thoracic")) == (610, 483)
+    # the paper preset alone flushes denormals (wall time); the others keep IEEE arithmetic
+    assert cfg.train.flush_denormal and not resolve("quick").train.flush_denormal
     assert resolve("quick", seed=5).seed == 5
     with pytest.raises(ValueError, match="unknown preset"):
         resolve("huge")

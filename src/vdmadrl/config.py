@@ -234,14 +234,16 @@ def _presets() -> dict[str, ReproduceConfig]:
         # General / 459 Thoracic cases (measured at seed 0: 600 -> 542 kept, 500 -> 475), a
         # 100-tree forest, all 8 patient models (the sequence models with early stopping on
         # held-out training cases), 7 mixers x 2 modes x 5 seeds, each mixer x mode's seeds
-        # trained as one stacked model
+        # trained as one stacked model, with denormals flushed to zero (1.3-1.5x on the
+        # central-Q learners late in training: TrainConfig.flush_denormal)
         "paper": ReproduceConfig(
             preset="paper", synth_cases=dict(PAPER_CASES),
             synth_caseend_range_s=SYNTH["paper"].caseend_range_s, eval_cases=None,
             model_params={"rf": {"n_estimators": 100}, **{
                 m: {"epochs": 10, "patience": 2} for m in ("gru", "transformer", "gru_trans")}},
             seeds=(0, 1, 2, 3, 4), stack_runs=True,
-            train=TrainConfig(online=OnlineConfig(n_epochs=10), tensorboard=False)),
+            train=TrainConfig(online=OnlineConfig(n_epochs=10), tensorboard=False,
+                              flush_denormal=True)),
         # the ablation of the robust-agent options (docs/robust): the quick preset's cohorts
         # and training, 3 mixers x 2 modes x 3 seeds per variant, judged on >= 100 true
         # patients per department (the test split plus 120 extra evaluation patients)

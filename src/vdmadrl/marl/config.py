@@ -356,7 +356,7 @@ class TrainConfig:
     an update 1.34x (QPLEX) to 1.50x (CW-QMIX) faster (``benchmarks/train_throughput.py
     --denormals``), the parameters after 390 updates equal to the bit there. Values below
     ~1.2e-38 become 0, so a run is not guaranteed to be the run without it. False (the
-    default): IEEE arithmetic, as the published numbers."""
+    default): IEEE arithmetic, as the published numbers; the ``paper`` preset sets it."""
 
     def __post_init__(self) -> None:
         if self.mode not in ("online", "offline"):
