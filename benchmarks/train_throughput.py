@@ -50,6 +50,12 @@ It prints the fraction of the optimizer state that is denormal, updates/s both w
 ratio, and how far the two copies' parameters are apart after those updates.
 
     .venv/bin/python benchmarks/train_throughput.py --denormals runs/general/cw_qmix-online-s0
+
+``--central-greedy R`` measures OW-QMIX's stacked step (R runs) as the learner runs it, without
+the evaluation of ``Q*_target(s, u_hat)`` that OW's weights do not read, against the step with
+that evaluation forced back on (CW-QMIX needs it), on the same kind of minibatches.
+
+    .venv/bin/python benchmarks/train_throughput.py --central-greedy 5 --mixers ow_qmix
 """
 
 from __future__ import annotations
@@ -264,6 +270,31 @@ def overheads_main(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
+def central_greedy_main(args: argparse.Namespace) -> list[dict]:
+    """OW-QMIX's update with and without the evaluation of ``Q*_target(s, u_hat)`` that its
+    weights do not read (``weighting_needs_central_greedy``): R stacked runs, the same
+    minibatches each way."""
+    r = int(args.central_greedy)
+    print(f"vdmadrl WQMIX update | aggregate gradient updates/s of R={r} stacked runs, wall (CPU)"
+          f" | minibatch {args.batch_size} | K={args.levels} | {_machine()}")
+    print(f"{'mixer':8s} {'skipped (ours)':>19s} {'evaluated':>19s} {'ratio':>5s}")
+    rows = []
+    for name in args.mixers.split(","):
+        cls = MIXERS[name]
+        if not getattr(cls, "has_central_q", False) or cls.weighting_needs_central_greedy:
+            continue
+        skipped = stacked_updates_per_s(name, r, args)
+        cls.weighting_needs_central_greedy = True
+        try:
+            evaluated = stacked_updates_per_s(name, r, args)
+        finally:
+            del cls.weighting_needs_central_greedy  # back to the class's own False
+        print(f"{name:8s} {skipped[0]:8.1f} ({skipped[1]:8.1f}) {evaluated[0]:8.1f} "
+              f"({evaluated[1]:8.1f}) {skipped[0] / evaluated[0]:5.2f}", flush=True)
+        rows.append({"mixer": name, "skipped": skipped, "evaluated": evaluated})
+    return rows
+
+
 def _denormal_fraction(learner) -> float:
     state = [v.flatten() for st in learner.optimizer.state.values() for v in st.values()
              if torch.is_tensor(v) and v.dim() > 0 and v.is_floating_point()]
@@ -345,7 +376,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
                     help="flush_denormal on the learners of trained online runs' checkpoints")
     ap.add_argument("--denormal-updates", type=int, default=400,
                     help="minibatches replayed each way (--denormals)")
+    ap.add_argument("--central-greedy", default=None, metavar="R",
+                    help="OW-QMIX's update (R stacked runs) without vs with the unread Q* pass")
     args = ap.parse_args(argv)
+    if args.central_greedy is not None:
+        torch.set_num_threads(1)
+        return central_greedy_main(args)
     if args.denormals is not None:
         torch.set_num_threads(1)
         return denormals_main(args)

@@ -237,3 +237,29 @@ def test_toy_env_dims_match_learner():
                  config=small("qmix"))
     s = torch.from_numpy(env.reset(np.array([0, 1]), seed=0))
     assert lr.greedy_actions(s, torch.full((2, 2), -1)).shape == (2, 2)
+
+
+@pytest.mark.parametrize(("name", "evaluations"), [("cw_qmix", 2), ("ow_qmix", 1)])
+def test_wqmix_evaluates_the_target_central_q_only_where_the_weights_read_it(
+        name, evaluations, monkeypatch):
+    """Each update evaluates the target Q* at (s', u_hat') for y; CW's weights also read
+    Q*_target(s, u_hat), OW's do not, so OW skips it (2 and 1 evaluations). Skipping changes
+    nothing: three OW updates with the evaluation forced back on give the same parameters."""
+    def params_after(force: bool) -> list[torch.Tensor]:
+        lr = Learner(n_agents=2, n_actions=3, state_dim=3, config=small(name), seed=3)
+        if force:
+            monkeypatch.setattr(type(lr.target_mixer), "weighting_needs_central_greedy", True)
+        calls = []
+        real = type(lr.target_mixer).central_q
+        monkeypatch.setattr(type(lr.target_mixer), "central_q",
+                            lambda self, *a: calls.append(self is lr.target_mixer) or real(self, *a))
+        for i in range(3):
+            lr.update(random_batch(i))
+        assert calls == [True] * (3 * (2 if force else evaluations))
+        monkeypatch.undo()
+        return [p.detach().clone() for p in lr.params]
+
+    plain = params_after(force=False)
+    if name == "ow_qmix":
+        for a, b in zip(plain, params_after(force=True), strict=True):
+            assert torch.equal(a, b)

@@ -202,8 +202,9 @@ def mixing_loss(mixer: Mixer, target_mixer: Mixer, batch: TransitionBatch, q: to
     if cls.has_central_q:
         central_qs = mixer.central_agent_qs(s, la)               # (B, N, K)
         q_star = mixer.central_mix(central_qs.gather(2, a.unsqueeze(2)).squeeze(2), s)
-        with torch.no_grad():
-            central_greedy = target_mixer.central_q(s, la, greedy_now)
+        with torch.no_grad():  # OW's weights do not read it: one evaluation of Q* fewer
+            central_greedy = (target_mixer.central_q(s, la, greedy_now)
+                              if cls.weighting_needs_central_greedy else None)
         w = cls.weighting(q_tot, y, is_greedy=(a == greedy_now).all(dim=1),
                           central_target_greedy=central_greedy, alpha=cfg.wqmix_alpha)
         td = losses.td_loss(q_tot, y, weights=w, mask=mask)

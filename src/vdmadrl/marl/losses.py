@@ -80,11 +80,12 @@ def td_loss(q: torch.Tensor, target: torch.Tensor, *, weights: torch.Tensor | No
 
 
 def ow_qmix_weights(q_tot: torch.Tensor, target: torch.Tensor, *, is_greedy: torch.Tensor,
-                    central_target_greedy: torch.Tensor, alpha: float) -> torch.Tensor:
+                    central_target_greedy: torch.Tensor | None, alpha: float) -> torch.Tensor:
     """OW-QMIX weights: 1 where ``Q_tot(s, u) < y`` (under-estimate), else ``alpha``.
 
     ``is_greedy`` and ``central_target_greedy`` are accepted for a common signature with
-    :func:`cw_qmix_weights` and ignored. Returns ``(B,)``, detached.
+    :func:`cw_qmix_weights` and ignored (the learner passes None for the latter and does not
+    compute it). Returns ``(B,)``, detached.
     """
     _check_same("target", target, q_tot)
     w = torch.where(q_tot.detach() < target.detach(), 1.0, alpha)

@@ -16,3 +16,4 @@ class OWQMixer(WeightedQMixer):
     """QMIX + central Q* with optimistic weighting (see :class:`WeightedQMixer`)."""
 
     weighting = staticmethod(losses.ow_qmix_weights)
+    weighting_needs_central_greedy = False

@@ -40,6 +40,9 @@ class WeightedQMixer(QMixer):
 
     has_central_q = True
     weighting: ClassVar[Callable[..., torch.Tensor]]
+    weighting_needs_central_greedy: ClassVar[bool] = True
+    """``weighting`` reads ``Q*_target(s, u_hat)`` (CW); False (OW): the learner passes None
+    and skips that evaluation of Q*, one of its three per update."""
 
     def __init__(self, n_agents: int, state_dim: int, n_actions: int, *,
                  embed_dim: int = 32, hypernet_dim: int = 64, central_embed_dim: int = 256,
