@@ -288,7 +288,7 @@ def central_greedy_main(args: argparse.Namespace) -> list[dict]:
         try:
             evaluated = stacked_updates_per_s(name, r, args)
         finally:
-            del cls.weighting_needs_central_greedy  # back to the class's own False
+            cls.weighting_needs_central_greedy = False  # the class's own value
         print(f"{name:8s} {skipped[0]:8.1f} ({skipped[1]:8.1f}) {evaluated[0]:8.1f} "
               f"({evaluated[1]:8.1f}) {skipped[0] / evaluated[0]:5.2f}", flush=True)
         rows.append({"mixer": name, "skipped": skipped, "evaluated": evaluated})

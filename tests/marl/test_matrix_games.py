@@ -167,8 +167,9 @@ def test_nonmonotonic_qplex_finds_optimum_with_noisy_minibatches(agent):
     (marl.md 1.4 item 7). The slow test below checks the pymarl regime on 3 seeds.
     GRU agents need about twice the updates: (0, 0) on 1 of 3 seeds after 1500, on 3 of 3
     after 3000 (hence slow). How near 8 Q_tot(0, 0) is after 1500 noisy steps depends on the
-    CPU's float kernels (the trajectory is chaotic): 8.00 on an Intel Xeon, 7.45 on an AMD
-    EPYC (seed 1 there: 8.00); within 1 of 8 it is still far above every other cell (<= 0)."""
+    CPU's float kernels (the trajectory is chaotic): within 0.5 on the Intel Xeon the test was
+    written on, 7.45 on an AMD EPYC (seed 1 there: 8.00); within 1 of 8 it is still far above
+    every other cell (<= 0)."""
     n_updates = 1500 if agent == "mlp" else 3000
     lr = train_game("qplex", NONMONOTONIC, n_updates, batch_size=32, lr=1e-3, agent=agent)
     table = q_table(lr)
@@ -208,7 +209,7 @@ def test_climbing_monotone_mixers_pick_the_safe_corner(mixer, seed, agent):
 def test_climbing_nonmonotone_methods_find_optimum(mixer, n_updates, lr, seed, agent):
     if agent == "gru" and mixer == "qplex":
         # (0, 0) after 600 updates on 3 of 3 seeds on an Intel Xeon, 2 of 3 on an AMD EPYC
-        # (seed 0 there: after 1200; the float kernels differ); 1200: 3 of 3 on both
+        # (seed 0 there: after 1200; the float kernels differ); 1200: 3 of 3 on the EPYC
         n_updates *= 4
     learner = train_game(mixer, CLIMBING, n_updates, seed=seed, lr=lr, agent=agent)
     assert greedy(learner) == (0, 0)

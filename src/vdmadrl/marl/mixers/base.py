@@ -30,7 +30,8 @@ class Mixer(nn.Module, ABC):
     * ``is_monotonic``: ``dQ_tot / dQ_i >= 0`` everywhere (hence IGM).
     * ``satisfies_igm``: the per-agent argmax is a joint argmax of the output by construction.
     * ``has_central_q``: the mixer also carries an unrestricted central ``Q*`` with its own
-      agent heads (WQMIX); provides ``central_agent_qs``, ``central_mix`` and ``weighting``.
+      agent heads (WQMIX); provides ``central_agent_qs``, ``central_mix`` and ``weighting``
+      (with ``weighting_needs_central_greedy``: whether the weights read ``Q*_target(s, u_hat)``).
     * ``has_state_value``: the mixer's output is QTRAN's ``Q_jt`` and it provides
       ``state_value(state) -> V_jt (B,)``; the agents are trained by the QTRAN penalties.
 
