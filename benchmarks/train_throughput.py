@@ -26,7 +26,7 @@ is the figure to report once those files exist.
     .venv/bin/python benchmarks/train_throughput.py --stacked 1,3,5
 
 ``--stacked 1,3,5`` measures instead the aggregate gradient updates/s of R runs (seeds) of
-each mixer trained as one stacked model (:class:`vdmadrl.marl.vectorized.StackedLearner`,
+each mixer trained as one stacked model (:class:`vdmadrl.marl.core.StackedLearner`,
 one ``vmap``-ed step for all R) against the same runs trained one after another (one
 ``Learner`` at a time: its updates/s is the aggregate), and prints their ratio.
 
@@ -51,6 +51,14 @@ ratio, and how far the two copies' parameters are apart after those updates.
 
     .venv/bin/python benchmarks/train_throughput.py --denormals runs/general/cw_qmix-online-s0
 
+``--versus-torch R`` measures the learner core (:mod:`vdmadrl.marl.core`) against the obvious
+implementation of the same update (the modules' own parameters, ``loss.backward()``,
+``clip_grad_norm_``, ``torch.optim.Adam``), in one run on the same minibatches: one run (the
+core's ``R = 1`` step, which every plain training takes) and ``R`` runs stacked against ``R``
+plain steps one after another, each with the ratio.
+
+    .venv/bin/python benchmarks/train_throughput.py --versus-torch 5 --mixers vdn,cw_qmix,qplex
+
 ``--central-greedy R`` measures OW-QMIX's stacked step (R runs) as the learner runs it, without
 the evaluation of ``Q*_target(s, u_hat)`` that OW's weights do not read, against the step with
 that evaluation forced back on (CW-QMIX needs it), on the same kind of minibatches.
@@ -70,11 +78,12 @@ import torch
 
 from vdmadrl.marl.buffer import ReplayBuffer
 from vdmadrl.marl.config import LearnerConfig, OnlineConfig
+from vdmadrl.marl.core import StackedLearner
 from vdmadrl.marl.games import ToyBatchedEnv
 from vdmadrl.marl.learner import Learner
 from vdmadrl.marl.mixers import MIXERS
 from vdmadrl.marl.online import rollout_round
-from vdmadrl.marl.vectorized import StackedLearner
+from vdmadrl.marl.recurrent import make_stacked
 
 STATE_DIM = 15
 
@@ -184,8 +193,8 @@ def stacked_updates_per_s(name: str, n_runs: int, args: argparse.Namespace,
     """Aggregate updates/s (wall, CPU) of ``n_runs`` runs stacked: each has its own buffer and
     replay generator, and one stacked step updates all of them (its loss run as ``how``,
     :func:`_wrap_loss`); and the seconds of the warm-up (which compiles), not timed."""
-    st = StackedLearner(n_agents=2, n_actions=args.levels, state_dim=STATE_DIM,
-                        config=LearnerConfig(mixer=name), seeds=range(n_runs))
+    st = make_stacked(n_agents=2, n_actions=args.levels, state_dim=STATE_DIM,
+                      config=LearnerConfig(mixer=name), seeds=range(n_runs))
     _wrap_loss(st, how)
     rngs = [np.random.default_rng(r) for r in range(n_runs)]
     bufs = [_filled_buffer(g, STATE_DIM, args.levels) for g in rngs]
@@ -296,7 +305,8 @@ def central_greedy_main(args: argparse.Namespace) -> list[dict]:
 
 
 def _denormal_fraction(learner) -> float:
-    state = [v.flatten() for st in learner.optimizer.state.values() for v in st.values()
+    state = [v.flatten() for st in learner.state_dict()["optimizer"]["state"].values()
+             for v in st.values()
              if torch.is_tensor(v) and v.dim() > 0 and v.is_floating_point()]
     v = torch.cat(state)
     return float(((v != 0) & (v.abs() < torch.finfo(v.dtype).tiny)).float().mean())
@@ -358,6 +368,92 @@ def denormals_main(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
+class _TorchStep:
+    """The obvious implementation of one run's update, for comparison with the learner core:
+    the learner's modules with parameters of their own, the same pure loss (``td_loss``),
+    ``loss.backward()``, ``clip_grad_norm_``, ``torch.optim.Adam(foreach=True)``, a hard
+    target copy every ``target_update_interval`` steps."""
+
+    def __init__(self, config: LearnerConfig, n_actions: int, seed: int):
+        from vdmadrl.marl.learner import td_loss
+
+        self.loss = td_loss
+        self.lr = Learner(n_agents=2, n_actions=n_actions, state_dim=STATE_DIM, config=config,
+                          seed=seed)  # its core is never made: the modules keep their own
+        self.params = [*self.lr.agents.parameters(), *self.lr.mixer.parameters()]
+        self.opt = torch.optim.Adam(self.params, lr=config.lr, eps=config.adam_eps,
+                                    foreach=True)
+        self.n = 0
+
+    def update(self, batch) -> None:
+        lr = self.lr
+        loss, _ = self.loss(lr.nets, batch, config=lr.config, mixer_cls=lr.mixer_cls,
+                            avail_actions=lr.avail_actions)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.params, lr.config.grad_clip_norm)
+        self.opt.step()
+        self.n += 1
+        if self.n % lr.config.target_update_interval == 0:
+            lr.target_agents.load_state_dict(lr.agents.state_dict())
+            lr.target_mixer.load_state_dict(lr.mixer.state_dict())
+
+
+def versus_torch_main(args: argparse.Namespace) -> list[dict]:
+    """The learner core against the obvious torch implementation (:class:`_TorchStep`), in one
+    run, on the same minibatches, in alternating blocks of ``--seconds`` / 4 (so a load that
+    comes and goes falls on both sides): one run (``Learner.update``, the core's ``R = 1``
+    step) against the plain step, and ``R`` runs stacked against ``R`` plain steps one after
+    another. Aggregate updates/s, CPU time (the machine may be shared), and the ratios."""
+    r = int(args.versus_torch)
+    print(f"vdmadrl learner core vs torch.optim | updates/s (CPU time), alternating blocks | "
+          f"minibatch {args.batch_size} | K={args.levels} | R={r} | {_machine()}")
+    print(f"{'mixer':8s} {'torch, 1 run':>13s} {'core, R=1':>10s} {'ratio':>5s} "
+          f"{'torch, R one by one':>20s} {'core, R stacked':>16s} {'ratio':>5s}")
+    rows = []
+    for name in args.mixers.split(","):
+        ups = _versus_torch(name, r, args)
+        print(f"{name:8s} {ups['torch1']:13.1f} {ups['core1']:10.1f} "
+              f"{ups['core1'] / ups['torch1']:5.2f} {ups['torchR']:20.1f} {ups['coreR']:16.1f} "
+              f"{ups['coreR'] / ups['torchR']:5.2f}", flush=True)
+        rows.append({"mixer": name, **ups})
+    return rows
+
+
+def _versus_torch(name: str, r: int, args: argparse.Namespace) -> dict[str, float]:
+    """Updates/s (CPU time) of the four sides of :func:`versus_torch_main` for one mixer."""
+    cfg = LearnerConfig(mixer=name)
+    rngs = [np.random.default_rng(k) for k in range(r)]
+    bufs = [_filled_buffer(g, STATE_DIM, args.levels) for g in rngs]
+    plain = [_TorchStep(cfg, args.levels, seed=k) for k in range(r)]
+    one = Learner(n_agents=2, n_actions=args.levels, state_dim=STATE_DIM, config=cfg, seed=0)
+    stacked = make_stacked(n_agents=2, n_actions=args.levels, state_dim=STATE_DIM, config=cfg,
+                           seeds=range(r))
+    n = args.batch_size
+    sides = {
+        "torch1": (lambda: plain[0].update(bufs[0].sample(n, rngs[0])), 1),
+        "core1": (lambda: one.update(bufs[0].sample(n, rngs[0])), 1),
+        "torchR": (lambda: [p.update(b.sample(n, g)) for p, b, g in zip(plain, bufs, rngs,
+                                                                         strict=True)], r),
+        "coreR": (lambda: stacked.update([b.sample(n, g) for b, g in zip(bufs, rngs,
+                                                                         strict=True)]), r),
+    }
+    cpu = dict.fromkeys(sides, 0.0)
+    done = dict.fromkeys(sides, 0)
+    for fn, _ in sides.values():  # warm-up
+        for _ in range(3):
+            fn()
+    block = args.seconds / 4
+    for _ in range(4):
+        for key, (fn, runs) in sides.items():
+            c0 = time.process_time()
+            while time.process_time() - c0 < block:
+                fn()
+                done[key] += runs
+            cpu[key] += time.process_time() - c0
+    return {k: done[k] / cpu[k] for k in sides}
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--mixers", default=",".join(MIXERS), help="comma-separated registry keys")
@@ -376,9 +472,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
                     help="flush_denormal on the learners of trained online runs' checkpoints")
     ap.add_argument("--denormal-updates", type=int, default=400,
                     help="minibatches replayed each way (--denormals)")
+    ap.add_argument("--versus-torch", default=None, metavar="R",
+                    help="the learner core (one run, and R stacked) against the plain "
+                         "torch.optim step")
     ap.add_argument("--central-greedy", default=None, metavar="R",
                     help="OW-QMIX's update (R stacked runs) without vs with the unread Q* pass")
     args = ap.parse_args(argv)
+    if args.versus_torch is not None:
+        return versus_torch_main(args)
     if args.central_greedy is not None:
         torch.set_num_threads(1)
         return central_greedy_main(args)

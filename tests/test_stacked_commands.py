@@ -82,34 +82,43 @@ def test_stacked_runs_equal_each_run_alone(tmp_path, data_and_sim, mode, env):
         torch.set_num_threads(threads)
 
 
-def test_stacking_refuses_what_it_does_not_implement(tmp_path, data_and_sim):
-    """GRU agents and the value check are not stacked: stackable names why, and
-    train_runs_stacked raises with that reason before training anything."""
+def test_gru_agents_and_the_value_check_stack(tmp_path, data_and_sim):
+    """GRU agents with the value check (every 10 of 40 offline updates), two seeds stacked
+    by train_runs_stacked against each seed by train_run: the same value_check.csv (4 rows,
+    rtol 1e-4: the batched products round differently) and metrics.csv losses; a
+    mismatched number of out folders is refused before anything is trained."""
     import dataclasses
 
-    from vdmadrl.commands import stackable, train_runs_stacked
+    from vdmadrl.commands import train_run, train_runs_stacked
 
     data, sim_dir, _ = data_and_sim
     config = _config()
-    assert stackable(config) is None
-    gru = dataclasses.replace(config, learner=dataclasses.replace(config.learner, agent="gru"))
-    checked = dataclasses.replace(config, value_check_every=3)
-    assert "agent='gru'" in stackable(gru)
-    assert "value check" in stackable(checked)
-    with pytest.raises(ValueError, match="value check"):
-        train_runs_stacked(data, sim_dir, [tmp_path / "a", tmp_path / "b"], mixer="vdn",
-                           mode="offline", seeds=[0, 1], config=checked)
-    assert not (tmp_path / "a").exists()
+    config = dataclasses.replace(
+        config, value_check_every=10, value_check_cases=2,
+        learner=dataclasses.replace(config.learner, agent="gru", rnn_hidden=8,
+                                    sequence_length=4, burn_in=1))
+    outs = [tmp_path / "s3", tmp_path / "s8"]
+    train_runs_stacked(data, sim_dir, outs, mixer="qmix", mode="offline", seeds=[3, 8],
+                       config=config)
+    for seed, out in zip([3, 8], outs, strict=True):
+        alone = tmp_path / f"alone-{seed}"
+        train_run(data, sim_dir, alone, mixer="qmix", mode="offline", seed=seed, config=config)
+        for name, column in (("value_check.csv", "q_tot_start"),
+                             ("value_check.csv", "mc_return_start"), ("metrics.csv", "loss")):
+            want = _column(alone, name, column)
+            assert want.size == (4 if name == "value_check.csv" else 40)
+            np.testing.assert_allclose(_column(out, name, column), want, rtol=1e-4)
     with pytest.raises(ValueError, match="one out folder"):
         train_runs_stacked(data, sim_dir, [tmp_path / "a"], mixer="vdn", mode="offline",
                            seeds=[0, 1], config=config)
+    assert not (tmp_path / "a").exists()
 
 
 def test_reproduce_stacks_the_replicates_of_each_mixer_and_mode(tmp_path):
     """With stack_runs, `reproduce` has one training stage per mixer x mode (x variant) that
     writes every replicate's folder, with the very child seeds of the unstacked grid (so a
     stacked run is the run of that seed), and the evaluation reads every folder; a variant
-    with GRU agents (not stackable) keeps one stage per run."""
+    with GRU agents is stacked the same way."""
     import dataclasses
 
     from vdmadrl.config import resolve
@@ -123,7 +132,7 @@ def test_reproduce_stacks_the_replicates_of_each_mixer_and_mode(tmp_path):
                     tmp_path / "eval", ())
     one, many = (_train_stages(c, seed_plan(c), tmp_path, d) for c in (plain, stacked))
     assert len(one["paper"]) == 2 * 2 * 3 and len(many["paper"]) == 2 * 2
-    assert len(many["gru"]) == len(one["gru"]) == 2 * 3
+    assert len(one["gru"]) == 2 * 3 and len(many["gru"]) == 2
     alone = {s.kwargs["out"]: s.kwargs["seed"] for s in one["paper"]}
     together = {o: seed for s in many["paper"]
                 for o, seed in zip(s.kwargs["outs"], s.kwargs["seeds"], strict=True)}

@@ -308,6 +308,9 @@ def train_cmd(
         help="online: cases in parallel (1 = Algorithm 1; default: the preset's)")] = None,
     cql_alpha: Annotated[float | None, typer.Option(help="offline: conservative penalty (0 = the paper)")] = None,
     resume: Annotated[bool, typer.Option(help="continue an interrupted run")] = False,
+    device: Annotated[str | None, typer.Option(
+        help="where the learner trains: cpu | cuda | cuda:N | mps (default: the preset's, "
+             "cpu)")] = None,
     set_: Annotated[list[str], typer.Option(
         "--set", help="a training setting PATH=VALUE (repeatable), e.g. learner.lr=1e-3, "
                       "offline.n_updates=5000")] = [],  # noqa: B006
@@ -326,7 +329,7 @@ def train_cmd(
     check_writable(out, folder=True)
     mixer_class(mixer)  # an unknown name fails here, naming the registered ones
     preset_cfg = resolve(preset)
-    cfg = override(preset_cfg.train, set_)
+    cfg = override(preset_cfg.train, [*set_, *([f"device={device}"] if device else [])])
     batch_cases = preset_cfg.batch_cases if batch_cases is None else batch_cases
     if cql_alpha is not None:
         cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, cql_alpha=cql_alpha))

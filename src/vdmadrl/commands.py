@@ -9,7 +9,7 @@ from pathlib import Path
 
 from vdmadrl.io import atomic_path, write_json
 
-__all__ = ["evaluate_runs", "stackable", "train_run", "train_runs_stacked"]
+__all__ = ["evaluate_runs", "train_run", "train_runs_stacked"]
 
 
 def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: str, mode: str,
@@ -28,6 +28,8 @@ def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: 
     With ``config.value_check_every > 0`` the value check rolls the greedy policy out in a
     separate env (:func:`~vdmadrl.sim.training.value_check_env`).
 
+    It is :func:`train_runs_stacked` for one seed.
+
     Args:
         data: the dataset (Parquet).
         sim_dir: a simulator folder from `vdmadrl sim fit`.
@@ -43,38 +45,10 @@ def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: 
             evaluation labels it ``"<variant>:<mixer>/<mode>/seed<k>"``.
         progress: ``progress(done, total, info)``.
     """
-    from vdmadrl.marl.recurrent import offline_dataset
-    from vdmadrl.marl.train import run_training
-    from vdmadrl.sim.training import training_env, training_transitions, value_check_env
-
-    setup = _RunSetup.load(data, sim_dir, config, mixer=mixer, mode=mode, seeds=[seed])
-    cfg, train, sim = setup.configs[0], setup.train, setup.sim
-    checks = {}
-    if cfg.value_check_every > 0:  # its own env: the training env's state stays untouched
-        checks = {"value_case_ids": setup.case_ids,
-                  "value_env": value_check_env(sim, train, cfg, seed=seed, batch_size=min(
-                      cfg.value_check_cases, setup.case_ids.size))}
-    if mode == "online":
-        env = training_env(sim, train, cfg, batch_size=batch_cases, seed=seed)
-        result = run_training(cfg, out, env=env, case_ids=setup.case_ids, resume=resume,
-                              progress=progress, **checks)
-    else:
-        ts = offline_dataset(training_transitions(sim, train, cfg), cfg.learner)
-        result = run_training(cfg, out, transitions=ts, n_actions=setup.levels.n_levels,
-                              resume=resume, progress=progress, **checks)
-    setup.finish(Path(out), data=data, sim_dir=sim_dir, seed=seed, replicate=replicate,
-                 variant=variant)
-    return result
-
-
-def stackable(config) -> str | None:
-    """Why the runs of ``config`` (a :class:`~vdmadrl.marl.config.TrainConfig`) cannot be
-    trained stacked (:func:`train_runs_stacked`), or None where they can."""
-    if config.learner.agent != "mlp":
-        return f"learner.agent={config.learner.agent!r}: only feed-forward agents are stacked"
-    if config.value_check_every > 0:
-        return "value_check_every > 0: the stacked runs do not run the value check"
-    return None
+    return train_runs_stacked(data, sim_dir, [out], mixer=mixer, mode=mode, seeds=[seed],
+                              config=config, batch_cases=batch_cases, resume=resume,
+                              replicates=[seed if replicate is None else replicate],
+                              variant=variant, progress=progress)[0]
 
 
 def train_runs_stacked(data: str | Path, sim_dir: str | Path, outs: Sequence[str | Path], *,
@@ -82,44 +56,54 @@ def train_runs_stacked(data: str | Path, sim_dir: str | Path, outs: Sequence[str
                        batch_cases: int = 16, resume: bool = False,
                        replicates: Sequence[int] | None = None, variant: str = "",
                        progress: Callable[[int, int, dict], None] | None = None) -> list:
-    """:func:`train_run` for several seeds of one mixer and mode, trained as one stacked model
-    (:func:`vdmadrl.marl.vectorized.run_training_stacked`): ``outs[r]`` gets what
+    """:func:`train_run` for several seeds of one mixer and mode, trained as one learner
+    core (:func:`vdmadrl.marl.train.run_training_stacked`): ``outs[r]`` gets what
     ``train_run(..., outs[r], seed=seeds[r], ...)`` writes, the same numbers to float rounding.
 
     Online, a training env whose transitions do not depend on the run seed (the learned
     model without ensemble or residual noise) is one env of ``len(seeds) x batch_cases``
     slots that steps every run's cases together; any other source (physiology, mixed,
-    ensemble, residual noise) gets one env per run, seeded by the run's seed, as alone.
+    ensemble, residual noise) gets one env per run, seeded by the run's seed, as alone. The
+    value check has one env per run, seeded by the run's seed, as alone.
 
     Raises:
-        ValueError: a config that cannot be stacked (:func:`stackable`); as many ``outs`` as
-            ``seeds`` (and ``replicates``) needed.
+        ValueError: not one out folder (and replicate) per seed; ``config.device`` is not
+            available here.
     """
     from vdmadrl.marl.recurrent import offline_dataset
-    from vdmadrl.marl.vectorized import run_training_stacked
-    from vdmadrl.sim.training import seed_free, training_env, training_transitions
+    from vdmadrl.marl.train import run_training_stacked, train_device
+    from vdmadrl.sim.training import seed_free, training_env, training_transitions, value_check_env
 
     replicates = list(seeds) if replicates is None else list(replicates)
     if not (len(outs) == len(seeds) == len(replicates)):
         raise ValueError(f"need one out folder and replicate per seed: {len(outs)} outs, "
                          f"{len(seeds)} seeds, {len(replicates)} replicates")
+    if config is not None:  # a GPU this machine lacks: before any data work
+        train_device(config.device)
     setup = _RunSetup.load(data, sim_dir, config, mixer=mixer, mode=mode, seeds=seeds)
-    why = stackable(setup.configs[0])
-    if why:
-        raise ValueError(f"cannot train stacked: {why}; use train_run per seed")
     cfg0, train, sim = setup.configs[0], setup.train, setup.sim
+    checks = {}
+    if cfg0.value_check_every > 0:  # their own envs: the training envs' state stays untouched
+        size = min(cfg0.value_check_cases, setup.case_ids.size)
+        checks = {"value_case_ids": setup.case_ids,
+                  "value_env": [value_check_env(sim, train, c, seed=c.seed, batch_size=size)
+                                for c in setup.configs]}
     if mode == "online":
-        env = (training_env(sim, train, cfg0, batch_size=batch_cases * len(seeds), seed=seeds[0])
-               if seed_free(cfg0) else
-               [training_env(sim, train, c, batch_size=batch_cases, seed=c.seed)
-                for c in setup.configs])
+        if len(seeds) == 1:
+            env = training_env(sim, train, cfg0, batch_size=batch_cases, seed=seeds[0])
+        elif seed_free(cfg0):
+            env = training_env(sim, train, cfg0, batch_size=batch_cases * len(seeds),
+                               seed=seeds[0])
+        else:
+            env = [training_env(sim, train, c, batch_size=batch_cases, seed=c.seed)
+                   for c in setup.configs]
         results = run_training_stacked(setup.configs, outs, env=env, case_ids=setup.case_ids,
-                                       resume=resume, progress=progress)
+                                       resume=resume, progress=progress, **checks)
     else:
         ts = offline_dataset(training_transitions(sim, train, cfg0), cfg0.learner)
         results = run_training_stacked(setup.configs, outs, transitions=ts,
                                        n_actions=setup.levels.n_levels, resume=resume,
-                                       progress=progress)
+                                       progress=progress, **checks)
     for out, seed, rep in zip(outs, seeds, replicates, strict=True):
         setup.finish(Path(out), data=data, sim_dir=sim_dir, seed=seed, replicate=rep,
                      variant=variant)

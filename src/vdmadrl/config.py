@@ -69,11 +69,11 @@ class ReproduceConfig:
             patients. Empty (the default): one grid with ``train``, the paper's protocol.
         ope: also run the off-policy evaluation (FQE/WIS) of every run.
         batch_cases: cases run in parallel in online training (1 = Algorithm 1 exactly).
-        stack_runs: train the seeds of each mixer x mode as one stacked model, in one worker
+        stack_runs: train the seeds of each mixer x mode as one learner core, in one worker
             (:func:`vdmadrl.commands.train_runs_stacked`: the same numbers per run to float
-            rounding, ~1.1-2.2x the throughput at 5 seeds, `benchmarks/train_throughput.py`).
-            False (the default): one worker per run. Runs that cannot be stacked (GRU agents,
-            the value check) are trained one by one either way.
+            rounding, ~1.1-2.2x the throughput at 5 seeds, `benchmarks/train_throughput.py`;
+            GRU agents and the value check included). False (the default): one worker per
+            run.
         executor: ``"process"`` (a local process pool) or ``"ray"``.
         jobs: worker processes (``None``: one per core).
     """

@@ -26,7 +26,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from vdmadrl.commands import stackable
 from vdmadrl.io import write_json
 from vdmadrl.seeds import SeedPlan
 from vdmadrl.stages import Stage, StageRunner, plain
@@ -420,8 +419,7 @@ def _train_stages(config, plan: SeedPlan, out: Path, d: _Department) -> dict[str
                 cost=_train_cost(train, "vdn", "offline", 1, n_cases))  # a rough stand-in
                 for rep in config.seeds if "offline" in modes]
             continue
-        why = stackable(train) if config.stack_runs else "stack_runs is off"
-        if why is None:  # the replicates of a mixer x mode as one stacked model
+        if config.stack_runs:  # the replicates of a mixer x mode as one learner core
             stages[variant] = [Stage(
                 f"train-{tag}-{mixer}-{mode}", stacked_train_stage,
                 {"data": d.data, "sim_dir": d.sim,
@@ -436,9 +434,6 @@ def _train_stages(config, plan: SeedPlan, out: Path, d: _Department) -> dict[str
                 cost=_train_cost(train, mixer, mode, len(config.seeds), n_cases))
                 for mixer in config.mixers for mode in modes]
             continue
-        if config.stack_runs:
-            log.info("%s%s: runs trained one by one: %s", d.name,
-                     f" {variant}" if variant else "", why)
         stages[variant] = [Stage(
             f"train-{tag}-{mixer}-{mode}-s{rep}", train_stage,
             {"data": d.data, "sim_dir": d.sim, "out": base / f"{mixer}-{mode}-s{rep}",

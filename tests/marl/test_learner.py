@@ -105,8 +105,8 @@ def test_grad_norm_is_clipped_over_all_parameters():
     batch = matrix_game_batch(NONMONOTONIC)
     m = lr.update(batch)
     assert m["grad_norm"] > 0.01  # reported before clipping
-    # recompute the clipped gradient norm from the stored grads
-    total = torch.sqrt(sum((p.grad**2).sum() for p in lr.params if p.grad is not None))
+    # recompute the clipped gradient norm from the step's clipped gradient
+    total = torch.sqrt(sum((g**2).sum() for g in lr.gradients().values()))
     assert total.item() == pytest.approx(0.01, rel=1e-3)
     assert any(not torch.equal(b, p) for b, p in zip(before, lr.params, strict=True))
 

@@ -159,17 +159,12 @@ def test_every_parameter_receives_a_gradient(name, agent):
     else:
         lr = make_learner(n_agents=2, n_actions=2, state_dim=3, config=cfg, seed=0)
         batch = SequenceBatch.from_steps(two_step_batch(), 2)
-    # take a fresh gradient and inspect it before the optimiser step
-    seen = {}
-    hooks = [p.register_hook(lambda g, n=n: seen.__setitem__(n, g.abs().sum().item()))
-             for n, p in [*(("agents." + k, v) for k, v in lr.agents.named_parameters()),
-                          *(("mixer." + k, v) for k, v in lr.mixer.named_parameters())]]
-    lr.update(batch)
-    for h in hooks:
-        h.remove()
+    lr.update(batch)  # the step's gradient, per parameter (clipping only scales it)
+    grads = lr.gradients()
     names = [*("agents." + k for k, _ in lr.agents.named_parameters()),
              *("mixer." + k for k, _ in lr.mixer.named_parameters())]
-    missing = [n for n in names if seen.get(n, 0.0) == 0.0]
+    assert list(grads) == names
+    missing = [n for n in names if float(grads[n].abs().sum()) == 0.0]
     assert not missing, f"parameters without gradient: {missing}"
 
 

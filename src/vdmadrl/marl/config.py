@@ -13,6 +13,7 @@ See ``shared/reference/marl.md`` sections 1.0-1.7.
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -357,8 +358,15 @@ class TrainConfig:
     --denormals``), the parameters after 390 updates equal to the bit there. Values below
     ~1.2e-38 become 0, so a run is not guaranteed to be the run without it. False (the
     default): IEEE arithmetic, as the published numbers; the ``paper`` preset sets it."""
+    device: str = "cpu"
+    """Where the learner trains: ``"cpu"`` (the default), ``"cuda"`` / ``"cuda:N"`` (an NVIDIA
+    GPU) or ``"mps"`` (an Apple GPU). The parameters, optimiser state and minibatches live
+    there; the env, the replay buffer and the saved files stay on the CPU. A run on another
+    device does not give the CPU's numbers to the bit (its kernels round differently)."""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.device, str) or not re.fullmatch(r"cpu|mps|cuda(:\d+)?", self.device):
+            raise ValueError(f"device must be 'cpu', 'cuda', 'cuda:N' or 'mps', got {self.device!r}")
         if self.mode not in ("online", "offline"):
             raise ValueError(f"mode must be 'online' or 'offline', got {self.mode!r}")
         if self.checkpoint_every < 1:

@@ -1,9 +1,9 @@
-"""One Learner for every mixer: agents + mixer + target networks + optimiser.
+"""One Learner for every mixer: agents + mixer + target networks, trained by the learner core.
 
 :func:`td_loss` holds the only TD logic of the package: a pure function of the networks'
-parameters and a batch, which ``Learner.update(batch)`` (online and offline training) and the
-stacked learner of :mod:`vdmadrl.marl.vectorized` (``torch.func.vmap`` over several runs'
-parameters) both call. The mixer class comes from the registry and its capability flags
+parameters and a batch, which the learner core (:mod:`vdmadrl.marl.core`) calls for one run
+(``Learner.update(batch)``, online and offline training) or ``torch.func.vmap``-s over the
+rows of several runs (the seeds of a stacked training). The mixer class comes from the registry and its capability flags
 select the loss terms; nothing here branches on a mixer's name:
 
 * every mixer: ``td_loss(Q_tot(s, u), y)`` with the double-Q target
@@ -21,20 +21,21 @@ select the loss terms; nothing here branches on a mixer's name:
   actions by cross-entropy, with its own optimiser and clip so the Q update is untouched; the
   argmax that picks ``u'`` in the target, and :meth:`Learner.greedy_actions`, only range over
   the levels with ``pi_b(u|s) / max_u pi_b(u|s) >= tau`` (:meth:`Learner.support`, which
-  :func:`td_loss` takes as its ``allowed`` mask; the behaviour model's own step is in
-  :meth:`Learner.update`, after the Q step, on the support it computed before it). The
+  :func:`td_loss` takes as its ``allowed`` mask; the behaviour model's own step is in the
+  core's step (:meth:`vdmadrl.marl.core.StackedLearner.update`), after the Q step, on the
+  support it computed before it). The
   per-agent maxima that define Q_tot (QPLEX's ``max_agent_qs``) and the mixers' own greedy
   actions at ``s`` (WQMIX's weights, QTRAN's ``L_opt``) stay unfiltered: they are part of
   the mixer's definition of Q_tot, not of the policy.
 
-Then Adam (or RMSprop), grad-norm clip over all trained parameters, and a hard target copy
-every ``target_update_interval`` gradient steps or Polyak averaging with ``target_tau``.
+Then (in the core) Adam (or RMSprop), grad-norm clip over all trained parameters, and a hard
+target copy every ``target_update_interval`` gradient steps or Polyak averaging with
+``target_tau``.
 """
 
 from __future__ import annotations
 
 import copy
-import math
 from pathlib import Path
 from typing import Any
 
@@ -44,42 +45,16 @@ from torch import nn
 from vdmadrl.io import damaged, load_torch, save_torch
 from vdmadrl.marl import losses
 from vdmadrl.marl.buffer import TransitionBatch
-from vdmadrl.marl.config import LearnerConfig, config_from_dict, config_to_dict
+from vdmadrl.marl.config import LearnerConfig, config_from_dict
+from vdmadrl.marl.core import FORMAT, StackedLearner
+from vdmadrl.marl.losses import bcq_behaviour_loss, bcq_support, masked_q
 from vdmadrl.marl.mixers import Mixer, make_mixer, mixer_class
 from vdmadrl.marl.networks import AgentQNetworks
 
 __all__ = ["Learner", "LearnerNets", "bcq_behaviour_loss", "bcq_support", "masked_q", "mix_all",
            "one_hot", "td_loss"]
 
-_FORMAT = 1
-
-
-def masked_q(q: torch.Tensor, avail_actions: torch.Tensor,
-             allowed: torch.Tensor | None = None) -> torch.Tensor:
-    """``q (B, N, K)`` with unavailable (padded) levels ``avail_actions (N, K)``, and those
-    outside ``allowed (B, N, K)`` bool when given, at -inf (for max/argmax)."""
-    keep = avail_actions if allowed is None else avail_actions & allowed
-    return q.masked_fill(~keep, float("-inf"))
-
-
-def bcq_support(logits: torch.Tensor, avail_actions: torch.Tensor, threshold: float) -> torch.Tensor:
-    """Discrete BCQ's allowed levels ``(B, N, K)`` bool from the behaviour model's logits
-    ``(B, N, K)`` (padded levels at -inf): ``pi_b(u|s) / max_u pi_b(u|s) >= tau``, computed
-    as ``logit_u - max_u logit_u >= log tau`` (the softmax normaliser cancels; tau = 0 allows
-    every available level). Each agent's most likely level is always allowed; padded levels
-    ``~avail_actions (N, K)`` never are."""
-    log_tau = math.log(threshold) if threshold > 0 else float("-inf")
-    return ((logits - logits.max(dim=-1, keepdim=True).values) >= log_tau) & avail_actions
-
-
-def bcq_behaviour_loss(logits: torch.Tensor, actions: torch.Tensor,
-                       mask: torch.Tensor | None = None) -> torch.Tensor:
-    """The behaviour model's cross-entropy on the recorded actions: logits ``(B, N, K)``
-    (padded levels at -inf), ``actions (B, N)`` -> ``mean_b sum_i -log pi_b(a_i | s)``
-    (masked mean over samples), a scalar."""
-    logp = torch.log_softmax(logits, dim=-1)                                # (B, N, K)
-    nll = -logp.gather(2, actions.unsqueeze(2)).squeeze(2).sum(dim=1)       # (B,)
-    return losses.masked_mean(nll, mask)
+_FORMAT = FORMAT
 
 
 def one_hot(actions: torch.Tensor, n_actions: int) -> torch.Tensor:
@@ -111,19 +86,21 @@ def mix_all(mixer: Mixer, q: torch.Tensor, state: torch.Tensor, *, joint: torch.
 
 class LearnerNets(nn.Module):
     """The four networks of a learner in one module (so ``torch.func`` can swap their
-    parameters for a stacked learner; see :mod:`vdmadrl.marl.vectorized`).
+    parameters for the rows of the learner core; see :mod:`vdmadrl.marl.core`).
 
-    ``forward(batch, **kw)`` is :func:`td_loss` of these networks.
+    ``forward(batch, **kw)`` is ``loss(self, batch, **kw)``: the learner class's pure loss
+    (:func:`td_loss` for feed-forward agents).
     """
 
-    def __init__(self, agents: AgentQNetworks, mixer: Mixer, target_agents: AgentQNetworks,
-                 target_mixer: Mixer):
+    def __init__(self, agents: nn.Module, mixer: Mixer, target_agents: nn.Module,
+                 target_mixer: Mixer, *, loss: Any = None):
         super().__init__()
         self.agents, self.mixer = agents, mixer
         self.target_agents, self.target_mixer = target_agents, target_mixer
+        self.loss = td_loss if loss is None else loss
 
-    def forward(self, batch: TransitionBatch, **kwargs: Any) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        return td_loss(self, batch, **kwargs)
+    def forward(self, batch: Any, **kwargs: Any) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        return self.loss(self, batch, **kwargs)
 
 
 def td_loss(nets: LearnerNets, batch: TransitionBatch, *, config: LearnerConfig,
@@ -132,7 +109,7 @@ def td_loss(nets: LearnerNets, batch: TransitionBatch, *, config: LearnerConfig,
             ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The loss of one gradient step (a pure function of the networks' parameters and the
     batch; the module docstring lists its terms). No ``.item()``, no data-dependent control
-    flow: it also runs under ``torch.func.vmap`` over stacked parameters.
+    flow: it also runs under ``torch.func.vmap`` over the rows of the learner core.
 
     The feed-forward agents' values, then :func:`mixing_loss`.
 
@@ -245,11 +222,16 @@ def mixing_loss(mixer: Mixer, target_mixer: Mixer, batch: TransitionBatch, q: to
     return loss, out
 
 
+
+
 class LearnerBase:
     """What every learner holds and does, whatever its agents: the mixer and the targets, the
-    available levels, the optimiser, the gradient step with its clip and target updates, the
-    joint tables and the checkpoint. Subclasses set ``agent`` (the ``LearnerConfig.agent``
-    they hold) and build their agents in :meth:`_make_agents`.
+    available levels, acting, the joint tables and the checkpoint; its training state (the
+    optimiser, the step with its clip and target updates, the counter) lives in the learner
+    core (:class:`~vdmadrl.marl.core.StackedLearner`), of this run alone unless a stacked
+    training adopted it, and its modules are views of that core's row. Subclasses set
+    ``agent`` (the ``LearnerConfig.agent`` they hold) and ``loss_fn`` (their pure loss), and
+    build their agents in :meth:`_make_agents`.
 
     Args:
         n_agents: N (2: propofol, remifentanil).
@@ -262,6 +244,8 @@ class LearnerBase:
     """
 
     agent: str = ""
+    loss_fn: Any = staticmethod(td_loss)
+    behaviour: AgentQNetworks | None = None
 
     def __init__(self, *, n_agents: int, n_actions: int, state_dim: int,
                  config: LearnerConfig, seed: int = 0):
@@ -288,16 +272,11 @@ class LearnerBase:
         self.target_mixer = copy.deepcopy(self.mixer)
         for p in (*self.target_agents.parameters(), *self.target_mixer.parameters()):
             p.requires_grad_(False)
-        self.params = [*self.agents.parameters(), *self.mixer.parameters()]
-        if config.optimizer == "adam":
-            self.optimizer: torch.optim.Optimizer = torch.optim.Adam(
-                self.params, lr=config.lr, eps=config.adam_eps, foreach=True)
-        else:
-            self.optimizer = torch.optim.RMSprop(self.params, lr=config.lr,
-                                                 alpha=config.rmsprop_alpha, eps=config.rmsprop_eps,
-                                                 foreach=True)
-        self.n_updates = 0
+        self.nets = LearnerNets(self.agents, self.mixer, self.target_agents, self.target_mixer,
+                                loss=type(self).loss_fn)
         self._joint: torch.Tensor | None = None
+        self._core: StackedLearner | None = None
+        self._row = 0
 
     def _make_agents(self) -> nn.Module:
         raise NotImplementedError
@@ -310,18 +289,74 @@ class LearnerBase:
         when given, at -inf, for max/argmax."""
         return masked_q(q, self.avail_actions, allowed)
 
+    def _move_to(self, device: torch.device) -> None:
+        """The modules and the level tables on ``device`` (the core calls it)."""
+        self.nets.to(device)
+        if self.behaviour is not None:
+            self.behaviour.to(device)
+        self.avail_actions = self.avail_actions.to(device)
+        if self._joint is not None:
+            self._joint = self._joint.to(device)
+
+    # ------------------------------------------------------------------ the core
+    @property
+    def core(self) -> StackedLearner:
+        """The learner core that holds this run's training state (made on first use: a core
+        of this run alone)."""
+        if self._core is None:
+            StackedLearner([self])  # adopts self: sets _core and _row
+        assert self._core is not None
+        return self._core
+
+    def alone(self) -> StackedLearner:
+        """A core of this run alone: :attr:`core` when it holds one run; otherwise this run
+        leaves the stacked core that adopted it for a core of its own (its state copied; the
+        stacked core no longer trains it)."""
+        if self.core.n_runs != 1:
+            StackedLearner([self])
+        return self.core
+
+    @property
+    def params(self) -> list[nn.Parameter]:
+        """The trained parameters: the agents', then the mixer's."""
+        return [*self.agents.parameters(), *self.mixer.parameters()]
+
+    @property
+    def n_updates(self) -> int:
+        """Gradient steps taken."""
+        return 0 if self._core is None else int(self._core.n_updates[self._row])
+
+    @property
+    def device(self) -> torch.device:
+        return self.avail_actions.device
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> LearnerBase:
+        """An independent learner of the same class, config and seed with this one's state
+        (parameters, targets, optimiser state, counter), in a core of its own."""
+        new = type(self)(n_agents=self.n_agents, n_actions=self.n_actions,
+                         state_dim=self.state_dim, config=self.config, seed=self.seed)
+        new.load_state_dict(self.state_dict())
+        memo[id(self)] = new
+        return new.to(self.device)
+
+    def to(self, device: str | torch.device) -> LearnerBase:
+        """Move the learner (its core's rows, optimiser state and its modules) to ``device``."""
+        self.core.to(device)
+        return self
+
     # ------------------------------------------------------------------ joint tables
     def joint_actions(self) -> torch.Tensor:
         """All ``K**N`` joint actions ``(J, N)`` (guarded by ``config.max_joint_actions``)."""
         if self._joint is None:
             self._joint = losses.joint_actions(self.n_agents, self.n_actions,
-                                               max_joint=self.config.max_joint_actions)
+                                               max_joint=self.config.max_joint_actions
+                                               ).to(self.device)
         return self._joint
 
     def joint_valid(self) -> torch.Tensor:
         """``(J,)`` bool: joint actions made of available levels only."""
         joint = self.joint_actions()
-        return self.avail_actions[torch.arange(self.n_agents), joint].all(dim=1)
+        return self.avail_actions[torch.arange(self.n_agents, device=self.device), joint].all(dim=1)
 
     def _mix_all(self, q: torch.Tensor, state: torch.Tensor, *, target: bool = False,
                  central: bool = False) -> torch.Tensor:
@@ -331,77 +366,48 @@ class LearnerBase:
                        central=central)
 
     # ------------------------------------------------------------------ training
-    def _step(self, loss: torch.Tensor, metrics: dict[str, torch.Tensor]) -> dict[str, float]:
-        """The optimiser step on ``loss`` (grad-norm clip), the target update, and the
-        metrics as floats: ``loss``, the four TD metrics, ``grad_norm``, then the rest."""
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.config.grad_clip_norm)
-        self.optimizer.step()
-        self.n_updates += 1
-        self._update_targets()
-        first = ("td_loss", "q_tot_mean", "target_mean", "td_abs_mean")
-        out = {"loss": float(loss.detach()), **{k: float(metrics[k]) for k in first},
-               "grad_norm": float(grad_norm)}
-        out.update({k: float(v.detach()) for k, v in metrics.items() if k not in first})
+    def _check_batch(self, batch: Any) -> None:
+        raise NotImplementedError
+
+    def update(self, batch: Any) -> dict[str, float]:
+        """One gradient step on ``batch`` (the learner core's step of this run); returns
+        scalar metrics.
+
+        Metrics: ``loss`` (total), ``td_loss``, ``q_tot_mean``, ``target_mean``,
+        ``td_abs_mean``, ``grad_norm`` (before clipping), plus ``central_loss`` and
+        ``weight_mean`` (WQMIX), ``opt_loss`` and ``nopt_loss`` (QTRAN), ``cql_penalty``,
+        ``bcq_loss`` (the behaviour model's cross-entropy, before its step) and
+        ``bcq_support`` (mean fraction of the available levels allowed at ``s'``).
+        """
+        core = self.core
+        batches: list[Any] = [None] * core.n_runs
+        batches[self._row] = batch
+        out = core.update(batches)[self._row]
+        assert out is not None
         return out
 
-    @torch.no_grad()
-    def _update_targets(self) -> None:
-        tau = self.config.target_tau
-        pairs = ((self.agents, self.target_agents), (self.mixer, self.target_mixer))
-        if tau is not None:
-            for online, target in pairs:
-                for p, tp in zip(online.parameters(), target.parameters(), strict=True):
-                    tp.mul_(1.0 - tau).add_(p, alpha=tau)
-        elif self.n_updates % self.config.target_update_interval == 0:
-            self.hard_update_targets()
+    def gradients(self) -> dict[str, torch.Tensor]:
+        """The gradient of the last :meth:`update`, clipped, by parameter name
+        (:meth:`StackedLearner.gradients <vdmadrl.marl.core.StackedLearner.gradients>`)."""
+        return self.core.gradients(self._row)
 
-    @torch.no_grad()
     def hard_update_targets(self) -> None:
         """Copy the online agents and mixer into the targets."""
-        self.target_agents.load_state_dict(self.agents.state_dict())
-        self.target_mixer.load_state_dict(self.mixer.state_dict())
+        self.core.hard_update_targets([self._row])
 
     # ------------------------------------------------------------------ persistence
     _checked_config: tuple[str, ...] = ("mixer",)
     """Config fields a checkpoint must share with the learner that loads it."""
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue training (tensors, state dicts and plain values)."""
-        return {
-            "format": _FORMAT,
-            "dims": {"n_agents": self.n_agents, "n_actions": self.n_actions,
-                     "state_dim": self.state_dim},
-            "seed": self.seed,
-            "config": config_to_dict(self.config),
-            "agents": self.agents.state_dict(),
-            "mixer": self.mixer.state_dict(),
-            "target_agents": self.target_agents.state_dict(),
-            "target_mixer": self.target_mixer.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "n_updates": self.n_updates,
-        }
+        """Everything needed to continue training (CPU tensors, state dicts and plain
+        values; the optimiser's state as ``torch.optim`` lays it out)."""
+        return self.core.run_state_dict(self._row)
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict` output; dims and the ``_checked_config`` fields must
-        match this learner."""
-        if state.get("format") != _FORMAT:
-            raise ValueError(f"unsupported learner checkpoint format {state.get('format')!r}")
-        dims = {"n_agents": self.n_agents, "n_actions": self.n_actions, "state_dim": self.state_dim}
-        if state["dims"] != dims:
-            raise ValueError(f"checkpoint dims {state['dims']} differ from this learner's {dims}")
-        for key in self._checked_config:
-            saved = state["config"].get(key)
-            if saved != getattr(self.config, key):
-                raise ValueError(f"checkpoint {key} {saved!r} differs from "
-                                 f"{getattr(self.config, key)!r}")
-        self.agents.load_state_dict(state["agents"])
-        self.mixer.load_state_dict(state["mixer"])
-        self.target_agents.load_state_dict(state["target_agents"])
-        self.target_mixer.load_state_dict(state["target_mixer"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.n_updates = int(state["n_updates"])
+        """Restore :meth:`state_dict` output; dims, the ``_checked_config`` fields and the
+        presence of a BCQ behaviour model must match this learner."""
+        self.core.load_run(self._row, state, check_seed=False)
 
     def save(self, path: str | Path) -> None:
         """``torch.save`` of :meth:`state_dict` (tensors and plain values only), atomically."""
@@ -426,17 +432,12 @@ class Learner(LearnerBase):
                  config: LearnerConfig, seed: int = 0):
         super().__init__(n_agents=n_agents, n_actions=n_actions, state_dim=state_dim,
                          config=config, seed=seed)
-        self.nets = LearnerNets(self.agents, self.mixer, self.target_agents, self.target_mixer)
-        self.behaviour: AgentQNetworks | None = None
-        self.behaviour_optimizer: torch.optim.Optimizer | None = None
         if config.bcq_threshold is not None:  # after the Q nets: their init is unchanged
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(seed + 1)
                 self.behaviour = AgentQNetworks(n_agents, state_dim, n_actions,
                                                 hidden=config.bcq_hidden,
                                                 share_params=config.share_agent_params)
-            self.behaviour_optimizer = torch.optim.Adam(self.behaviour.parameters(), lr=config.lr,
-                                                        eps=config.adam_eps, foreach=True)
 
     def _make_agents(self) -> nn.Module:
         c = self.config
@@ -496,6 +497,8 @@ class Learner(LearnerBase):
 
     # ------------------------------------------------------------------ training
     def _check_batch(self, batch: TransitionBatch) -> None:
+        if not isinstance(batch, TransitionBatch):
+            raise ValueError(f"a Learner trains on a TransitionBatch, got {type(batch).__name__}")
         if batch.state.shape[1] != self.state_dim or batch.actions.shape[1] != self.n_agents:
             raise ValueError(f"batch has state dim {batch.state.shape[1]} and {batch.actions.shape[1]} "
                              f"agents; learner expects {self.state_dim} and {self.n_agents}")
@@ -503,64 +506,11 @@ class Learner(LearnerBase):
         if int(a.min()) < 0 or int(a.max()) >= self.n_actions:
             raise ValueError(f"actions must be in [0, {self.n_actions}), got "
                              f"[{int(a.min())}, {int(a.max())}]")
-        if not bool(self.avail_actions.gather(1, a.T).all()):
+        if not bool(self.avail_actions.gather(1, a.T.to(self.device)).all()):
             raise ValueError("batch contains unavailable (padded) action levels")
         la = batch.last_actions
         if int(la.min()) < -1 or int(la.max()) >= self.n_actions:
             raise ValueError(f"last_actions must be in [-1, {self.n_actions})")
-
-    def update(self, batch: TransitionBatch) -> dict[str, float]:
-        """One gradient step on ``batch``; returns scalar metrics.
-
-        Metrics: ``loss`` (total), ``td_loss``, ``q_tot_mean``, ``target_mean``,
-        ``td_abs_mean``, ``grad_norm`` (before clipping), plus ``central_loss`` and
-        ``weight_mean`` (WQMIX), ``opt_loss`` and ``nopt_loss`` (QTRAN), ``cql_penalty``,
-        ``bcq_loss`` (the behaviour model's cross-entropy, before its step) and
-        ``bcq_support`` (mean fraction of the available levels allowed at ``s'``).
-        """
-        self._check_batch(batch)
-        s, a, la, s2, mask = batch.state, batch.actions, batch.last_actions, batch.next_state, batch.mask
-        allowed_next = self.support(s2, a)                           # None without BCQ
-        loss, metrics = td_loss(self.nets, batch, config=self.config, mixer_cls=self.mixer_cls,
-                                avail_actions=self.avail_actions, allowed=allowed_next,
-                                joint=self.joint_actions() if self.config.cql_alpha > 0 else None)
-        out = self._step(loss, metrics)
-        if self.behaviour is not None:
-            out.update({k: float(v.detach()) for k, v in
-                        self._update_behaviour(s, la, a, mask, allowed_next).items()})
-        return out
-
-    def _update_behaviour(self, s: torch.Tensor, la: torch.Tensor, a: torch.Tensor,
-                          mask: torch.Tensor | None,
-                          allowed_next: torch.Tensor) -> dict[str, torch.Tensor]:
-        """One cross-entropy step of the behaviour model on the recorded actions ``a (B, N)``
-        (:func:`bcq_behaviour_loss`)."""
-        assert self.behaviour is not None and self.behaviour_optimizer is not None
-        bc_loss = bcq_behaviour_loss(self.behaviour_logits(s, la), a, mask)
-        self.behaviour_optimizer.zero_grad(set_to_none=True)
-        bc_loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.behaviour.parameters(), self.config.grad_clip_norm)
-        self.behaviour_optimizer.step()
-        frac = allowed_next.sum(dim=(1, 2)).to(s.dtype) / self.avail_actions.sum()
-        return {"bcq_loss": bc_loss, "bcq_support": losses.masked_mean(frac, mask)}
-
-    # ------------------------------------------------------------------ persistence
-    def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue training (tensors, state dicts and plain values),
-        the behaviour model's too with BCQ."""
-        return {**super().state_dict(), **({} if self.behaviour is None else {
-            "behaviour": self.behaviour.state_dict(),
-            "behaviour_optimizer": self.behaviour_optimizer.state_dict()})}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict` output; dims and mixer must match this learner."""
-        if (self.behaviour is None) != ("behaviour" not in state):
-            raise ValueError("checkpoint and learner differ in having a BCQ behaviour model "
-                             "(LearnerConfig.bcq_threshold)")
-        super().load_state_dict(state)
-        if self.behaviour is not None:
-            self.behaviour.load_state_dict(state["behaviour"])
-            self.behaviour_optimizer.load_state_dict(state["behaviour_optimizer"])
 
     @classmethod
     def load(cls, path: str | Path) -> Learner:

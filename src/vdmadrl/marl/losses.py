@@ -8,14 +8,18 @@ normalise by the number of valid transitions).
 from __future__ import annotations
 
 import itertools
+import math
 
 import torch
 
 __all__ = [
+    "bcq_behaviour_loss",
+    "bcq_support",
     "cw_qmix_weights",
     "joint_actions",
     "joint_cql_penalty",
     "masked_mean",
+    "masked_q",
     "ow_qmix_weights",
     "qtran_penalties",
     "td_loss",
@@ -179,3 +183,31 @@ def joint_cql_penalty(q_all: torch.Tensor, q_data: torch.Tensor, *,
     if valid is not None:
         q_all = q_all.masked_fill(~valid.expand_as(q_all), float("-inf"))
     return masked_mean(torch.logsumexp(q_all, dim=1) - q_data, mask)
+
+
+def masked_q(q: torch.Tensor, avail_actions: torch.Tensor,
+             allowed: torch.Tensor | None = None) -> torch.Tensor:
+    """``q (B, N, K)`` with unavailable (padded) levels ``avail_actions (N, K)``, and those
+    outside ``allowed (B, N, K)`` bool when given, at -inf (for max/argmax)."""
+    keep = avail_actions if allowed is None else avail_actions & allowed
+    return q.masked_fill(~keep, float("-inf"))
+
+
+def bcq_support(logits: torch.Tensor, avail_actions: torch.Tensor, threshold: float) -> torch.Tensor:
+    """Discrete BCQ's allowed levels ``(B, N, K)`` bool from the behaviour model's logits
+    ``(B, N, K)`` (padded levels at -inf): ``pi_b(u|s) / max_u pi_b(u|s) >= tau``, computed
+    as ``logit_u - max_u logit_u >= log tau`` (the softmax normaliser cancels; tau = 0 allows
+    every available level). Each agent's most likely level is always allowed; padded levels
+    ``~avail_actions (N, K)`` never are."""
+    log_tau = math.log(threshold) if threshold > 0 else float("-inf")
+    return ((logits - logits.max(dim=-1, keepdim=True).values) >= log_tau) & avail_actions
+
+
+def bcq_behaviour_loss(logits: torch.Tensor, actions: torch.Tensor,
+                       mask: torch.Tensor | None = None) -> torch.Tensor:
+    """The behaviour model's cross-entropy on the recorded actions: logits ``(B, N, K)``
+    (padded levels at -inf), ``actions (B, N)`` -> ``mean_b sum_i -log pi_b(a_i | s)``
+    (masked mean over samples), a scalar."""
+    logp = torch.log_softmax(logits, dim=-1)                                # (B, N, K)
+    nll = -logp.gather(2, actions.unsqueeze(2)).squeeze(2).sum(dim=1)       # (B,)
+    return masked_mean(nll, mask)

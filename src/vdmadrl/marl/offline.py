@@ -1,5 +1,8 @@
 """Offline training from recorded clinical transitions (the paper's offline mode).
 
+The loop is written once, for the ``R >= 1`` runs of a learner core
+(:func:`train_offline_stacked`); :func:`train_offline` is its ``R = 1`` case.
+
 Transitions ``(s, u, r, s')`` come from the dataset's trajectories with the recorded doses
 mapped to the nearest action levels (``vdmadrl.sim.features`` builds the arrays). Each
 gradient step draws a uniform minibatch (with replacement) and calls
@@ -14,21 +17,62 @@ default) reproduces the paper.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from vdmadrl.marl.buffer import TransitionSet
 from vdmadrl.marl.config import OfflineConfig
+from vdmadrl.marl.core import StackedLearner
 from vdmadrl.marl.learner import Learner
+from vdmadrl.marl.recurrent import RecurrentLearner, check_data
+from vdmadrl.marl.sequences import SequenceSet
 
-__all__ = ["train_offline"]
+__all__ = ["train_offline", "train_offline_stacked"]
 
 
-def train_offline(transitions: TransitionSet, learner: Learner, config: OfflineConfig, *,
-                  rng: np.random.Generator,
-                  on_update: Callable[[dict[str, float]], None] | None = None) -> Learner:
-    """Train until ``learner.n_updates == config.n_updates`` (so a restored learner resumes).
+def train_offline_stacked(transitions: TransitionSet | SequenceSet
+                          | Sequence[TransitionSet | SequenceSet],
+                          learner: StackedLearner, config: OfflineConfig, *,
+                          rngs: Sequence[np.random.Generator],
+                          on_update: Callable[[int, dict[str, float]], None] | None = None,
+                          ) -> StackedLearner:
+    """Train every run of the learner core until its ``n_updates`` reaches
+    ``config.n_updates`` (so a restored run resumes): each run draws its minibatches from its
+    own ``rngs[r]`` (and its own transitions when a sequence is given).
+
+    ``on_update(run, metrics)`` is called after each step of each run (metrics plus
+    ``update``).
+    """
+    r = learner.n_runs
+    sets = list(transitions) if isinstance(transitions, Sequence) else [transitions] * r
+    if len(sets) != r or len(rngs) != r:
+        raise ValueError(f"need one transition set (or one for all) and one rng per run ({r})")
+    for ts in sets:
+        check_data(learner.config, ts)
+        if ts.n_agents != learner.n_agents or ts.state_dim != learner.state_dim:
+            raise ValueError(f"transitions have {ts.n_agents} agents and state dim {ts.state_dim}; "
+                             f"learner expects {learner.n_agents} and {learner.state_dim}")
+        if ts.max_action >= learner.n_actions:
+            raise ValueError(f"transitions contain action index {ts.max_action} but the "
+                             f"learner has {learner.n_actions} levels")
+    while (learner.n_updates < config.n_updates).any():
+        batches = [sets[i].sample(config.batch_size, rngs[i])
+                   if learner.n_updates[i] < config.n_updates else None for i in range(r)]
+        metrics = learner.update(batches)
+        if on_update is not None:
+            for i, m in enumerate(metrics):
+                if m is not None:
+                    on_update(i, {"update": int(learner.n_updates[i]), **m})
+    return learner
+
+
+def train_offline(transitions: TransitionSet | SequenceSet, learner: Learner | RecurrentLearner,
+                  config: OfflineConfig, *, rng: np.random.Generator,
+                  on_update: Callable[[dict[str, float]], None] | None = None
+                  ) -> Learner | RecurrentLearner:
+    """:func:`train_offline_stacked` for one run: train until ``learner.n_updates ==
+    config.n_updates`` (so a restored learner resumes).
 
     Args:
         transitions: the offline data.
@@ -39,15 +83,6 @@ def train_offline(transitions: TransitionSet, learner: Learner, config: OfflineC
     Returns:
         ``learner``.
     """
-    if transitions.n_agents != learner.n_agents or transitions.state_dim != learner.state_dim:
-        raise ValueError(f"transitions have {transitions.n_agents} agents and state dim "
-                         f"{transitions.state_dim}; learner expects {learner.n_agents} and "
-                         f"{learner.state_dim}")
-    if transitions.max_action >= learner.n_actions:
-        raise ValueError(f"transitions contain action index {transitions.max_action} but the "
-                         f"learner has {learner.n_actions} levels")
-    while learner.n_updates < config.n_updates:
-        metrics = learner.update(transitions.sample(config.batch_size, rng))
-        if on_update is not None:
-            on_update({"update": learner.n_updates, **metrics})
+    train_offline_stacked(transitions, learner.alone(), config, rngs=[rng],
+                          on_update=None if on_update is None else lambda _, m: on_update(m))
     return learner

@@ -29,11 +29,13 @@ Acting: :meth:`RecurrentLearner.greedy_step` carries the hidden state from step 
 :meth:`RecurrentLearner.greedy_actions` without ``hidden`` is the first step of an episode.
 
 Selecting by ``config.agent`` (one place): :func:`learner_class`, :func:`make_learner`,
-:func:`load_learner`, :func:`replay_buffer` and :func:`offline_dataset`.
+:func:`make_stacked` (the learner core of several seeds), :func:`load_learner`,
+:func:`replay_buffer` and :func:`offline_dataset`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +45,8 @@ from torch import nn
 from vdmadrl.io import damaged, load_torch
 from vdmadrl.marl.buffer import ReplayBuffer, TransitionBatch, TransitionSet
 from vdmadrl.marl.config import LearnerConfig, config_from_dict
-from vdmadrl.marl.learner import Learner, LearnerBase, mixing_loss
+from vdmadrl.marl.core import StackedLearner
+from vdmadrl.marl.learner import Learner, LearnerBase, LearnerNets, mixing_loss
 from vdmadrl.marl.networks import GroupedLinear, one_hot_actions
 from vdmadrl.marl.sequences import SequenceBatch, SequenceBuffer, SequenceSet
 
@@ -56,8 +59,10 @@ __all__ = [
     "learner_class",
     "load_learner",
     "make_learner",
+    "make_stacked",
     "offline_dataset",
     "replay_buffer",
+    "sequence_td_loss",
 ]
 
 _FORMAT = 1
@@ -207,10 +212,9 @@ class RecurrentAgentQNetworks(nn.Module):
         out = []
         for t in range(n_steps):
             h = self.rnn.step(gi[:, t], h)
-            if detach_after is not None:
+            if detach_after is not None:  # no data-dependent branch: it runs under vmap
                 stop = (detach_after == t + 1).repeat_interleave(rows_per_b)
-                if bool(stop.any()):
-                    h = torch.where(stop.view(1, -1, 1), h.detach(), h)
+                h = torch.where(stop.view(1, -1, 1), h.detach(), h)
             out.append(h)
         hs = torch.stack(out, dim=1)                                       # (G, L, R, H)
         q = self.fc2(hs.reshape(g, -1, self.hidden)).reshape(g, n_steps, -1, self.n_actions)
@@ -221,6 +225,49 @@ class RecurrentAgentQNetworks(nn.Module):
             return y.permute(2, 1, 0, 3)             # G = N, R = B
 
         return back(q), back(hs)
+
+
+def sequence_td_loss(nets: LearnerNets, batch: SequenceBatch, *, config: LearnerConfig,
+                     mixer_cls: type, avail_actions: torch.Tensor,
+                     allowed: torch.Tensor | None = None, joint: torch.Tensor | None = None
+                     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The loss of one gradient step of recurrent agents on chunks of episodes: the terms of
+    :func:`~vdmadrl.marl.learner.td_loss`, each a masked mean over the trained steps (steps
+    1-3 of the module docstring). A pure function of the networks' parameters and the batch,
+    with no data-dependent control flow, so the learner core also ``vmap``-s it over runs.
+
+    Args:
+        nets: online and target GRU agents and mixer.
+        batch: ``B`` chunks of ``L`` steps (validated by the caller).
+        config, mixer_cls, avail_actions, joint: as ``td_loss``.
+        allowed: must be None (BCQ is for feed-forward agents).
+    Returns:
+        As ``td_loss``.
+    """
+    if allowed is not None:
+        raise ValueError("recurrent agents have no BCQ support mask")
+    b, n_steps = batch.state.shape[:2]
+    m = b * n_steps
+
+    def flat(t: torch.Tensor) -> torch.Tensor:
+        return t.reshape(m, *t.shape[2:])
+
+    q_seq, h_seq = nets.agents.unroll(batch.state, batch.last_actions,
+                                      detach_after=batch.burn_in)          # (B, L, N, K/H)
+    steps = TransitionBatch(state=flat(batch.state), actions=flat(batch.actions),
+                            last_actions=flat(batch.last_actions), reward=flat(batch.reward),
+                            next_state=flat(batch.next_state),
+                            terminated=flat(batch.terminated), truncated=flat(batch.truncated),
+                            mask=flat(batch.mask))
+    with torch.no_grad():
+        _, h_target = nets.target_agents.unroll(batch.state, batch.last_actions)
+        # agents' values at s_{t+1}: one more step on (s_{t+1}, u_t) from the state after t
+        q2_target = nets.target_agents(steps.next_state, steps.actions, flat(h_target))[0]
+        q2_select = (nets.agents(steps.next_state, steps.actions, flat(h_seq).detach())[0]
+                     if config.double_q else q2_target)
+    return mixing_loss(nets.mixer, nets.target_mixer, steps, flat(q_seq), q2_target, q2_select,
+                       config=config, mixer_cls=mixer_cls, avail_actions=avail_actions,
+                       joint=joint)
 
 
 class RecurrentLearner(LearnerBase):
@@ -241,6 +288,7 @@ class RecurrentLearner(LearnerBase):
     """
 
     agent = "gru"
+    loss_fn = staticmethod(sequence_td_loss)
     _checked_config = ("mixer", "agent", "rnn_hidden")
 
     def _make_agents(self) -> nn.Module:
@@ -313,38 +361,12 @@ class RecurrentLearner(LearnerBase):
             raise ValueError(f"last_actions must be in [-1, {self.n_actions})")
 
     def loss(self, batch: SequenceBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """The training loss of ``batch`` (with its graph) and its metric tensors.
-
-        The terms of :meth:`Learner.update`, each a masked mean over the trained steps.
-        """
+        """The training loss of ``batch`` (with its graph) and its metric tensors:
+        :func:`sequence_td_loss` of this learner's networks."""
         self._check_batch(batch)
-        b, n_steps = batch.state.shape[:2]
-        m = b * n_steps
-
-        def flat(t: torch.Tensor) -> torch.Tensor:
-            return t.reshape(m, *t.shape[2:])
-
-        q_seq, h_seq = self.agents.unroll(batch.state, batch.last_actions,
-                                          detach_after=batch.burn_in)     # (B, L, N, K/H)
-        steps = TransitionBatch(state=flat(batch.state), actions=flat(batch.actions),
-                                last_actions=flat(batch.last_actions), reward=flat(batch.reward),
-                                next_state=flat(batch.next_state),
-                                terminated=flat(batch.terminated), truncated=flat(batch.truncated),
-                                mask=flat(batch.mask))
-        with torch.no_grad():
-            _, h_target = self.target_agents.unroll(batch.state, batch.last_actions)
-            # agents' values at s_{t+1}: one more step on (s_{t+1}, u_t) from the state after t
-            q2_target = self.target_agents(steps.next_state, steps.actions, flat(h_target))[0]
-            q2_select = (self.agents(steps.next_state, steps.actions, flat(h_seq).detach())[0]
-                         if self.config.double_q else q2_target)
-        return mixing_loss(self.mixer, self.target_mixer, steps, flat(q_seq), q2_target,
-                           q2_select, config=self.config, mixer_cls=self.mixer_cls,
-                           avail_actions=self.avail_actions,
-                           joint=self.joint_actions() if self.config.cql_alpha > 0 else None)
-
-    def update(self, batch: SequenceBatch) -> dict[str, float]:
-        """One gradient step on ``batch``; the metrics of :meth:`Learner.update`."""
-        return self._step(*self.loss(batch))
+        return sequence_td_loss(self.nets, batch, config=self.config, mixer_cls=self.mixer_cls,
+                                avail_actions=self.avail_actions,
+                                joint=self.joint_actions() if self.config.cql_alpha > 0 else None)
 
     @classmethod
     def load(cls, path: str | Path) -> RecurrentLearner:
@@ -372,6 +394,18 @@ def make_learner(*, n_agents: int, n_actions: int, state_dim: int, config: Learn
     """The learner that ``config.agent`` names."""
     return learner_class(config.agent)(n_agents=n_agents, n_actions=n_actions,
                                        state_dim=state_dim, config=config, seed=seed)
+
+
+def make_stacked(*, n_agents: int, n_actions: int, state_dim: int, config: LearnerConfig,
+                 seeds: Sequence[int], device: str | torch.device | None = None) -> StackedLearner:
+    """The learner core of ``len(seeds)`` fresh learners of ``config.agent``'s kind, run ``r``
+    starting exactly as ``make_learner(..., seed=seeds[r])``."""
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds must name at least one run")
+    return StackedLearner([make_learner(n_agents=n_agents, n_actions=n_actions,
+                                        state_dim=state_dim, config=config, seed=s)
+                           for s in seeds], device=device)
 
 
 def load_learner(path: str | Path) -> Learner | RecurrentLearner:

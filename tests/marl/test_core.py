@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -23,10 +24,10 @@ from vdmadrl.marl.buffer import TransitionBatch
 from vdmadrl.marl.config import LearnerConfig, OfflineConfig, OnlineConfig, TrainConfig
 from vdmadrl.marl.games import ToyBatchedEnv
 from vdmadrl.marl.learner import Learner
-from vdmadrl.marl.online import OnlineGenerators, train_online
+from vdmadrl.marl.online import OnlineGenerators, train_online, train_online_stacked
+from vdmadrl.marl.recurrent import make_stacked
 from vdmadrl.marl.registry import mixer_keys
-from vdmadrl.marl.train import run_training
-from vdmadrl.marl.vectorized import StackedLearner, run_training_stacked, train_online_stacked
+from vdmadrl.marl.train import run_training, run_training_stacked
 
 RTOL, ATOL = 1e-4, 1e-5
 SMALL = {"cw_qmix": {"central_embed_dim": 32, "central_agent_hidden": (16,)},
@@ -56,6 +57,62 @@ def read_csv(path):
         return list(csv.DictReader(fh))
 
 
+@pytest.mark.parametrize(("optimizer", "size"), [("adam", "small"), ("rmsprop", "small"),
+                                                  ("adam", "default")])
+@pytest.mark.parametrize("mixer", mixer_keys())
+def test_one_run_is_torch_optim_to_the_bit(mixer, optimizer, size, clinician_set):
+    """The core's step of one run is the plain step of torch: the same pure loss on the
+    modules' own parameters, ``clip_grad_norm_`` and ``torch.optim.Adam`` / ``RMSprop``
+    (foreach), a hard target copy every 7 steps. 40 updates of 16 transitions, grad clipping
+    active (``grad_clip_norm`` 0.5): every parameter and every metric equal to the bit.
+
+    ``size="default"`` is the climbing game's full batch with the mixers' default widths and
+    shared agents (1 + 3 + 2 inputs, 32 wide): parameters whose sizes are not multiples of
+    16 floats, which a row laid out without padding would start unaligned, where the kernels
+    sum in another order (OW-QMIX's gradient norm then moved in its 8th digit at the 6th
+    step on an AMD EPYC, and the climbing-game test failed at 300 steps)."""
+    from vdmadrl.marl.games import CLIMBING, matrix_game_batch
+    from vdmadrl.marl.learner import td_loss
+
+    ts, _ = clinician_set
+    dim = 3
+    if size == "default":
+        game, dim = matrix_game_batch(CLIMBING), 1
+        ts = SimpleNamespace(sample=lambda n, g: game)
+    cfg = (small(mixer, optimizer=optimizer, grad_clip_norm=0.5) if size == "small" else
+           LearnerConfig(mixer=mixer, agent_hidden=(32,), share_agent_params=True, lr=1e-3,
+                         target_update_interval=7))
+    lr = Learner(n_agents=2, n_actions=3, state_dim=dim, config=cfg, seed=2)
+    ref = Learner(n_agents=2, n_actions=3, state_dim=dim, config=cfg, seed=2)  # core never made
+    params = [*ref.agents.parameters(), *ref.mixer.parameters()]
+    opt = (torch.optim.Adam(params, lr=cfg.lr, eps=cfg.adam_eps, foreach=True)
+           if optimizer == "adam" else
+           torch.optim.RMSprop(params, lr=cfg.lr, alpha=cfg.rmsprop_alpha, eps=cfg.rmsprop_eps,
+                               foreach=True))
+    g1, g2 = np.random.default_rng(0), np.random.default_rng(0)
+    clipped = 0
+    for step in range(1, 41 if size == "small" else 61):
+        batch = ts.sample(16, g1)
+        loss, m = td_loss(ref.nets, batch, config=cfg, mixer_cls=ref.mixer_cls,
+                          avail_actions=ref.avail_actions)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip_norm))
+        opt.step()
+        if step % cfg.target_update_interval == 0:
+            ref.target_agents.load_state_dict(ref.agents.state_dict())
+            ref.target_mixer.load_state_dict(ref.mixer.state_dict())
+        got = lr.update(ts.sample(16, g2))
+        assert got["loss"] == float(loss.detach()) and got["grad_norm"] == norm, step
+        assert all(got[k] == float(v) for k, v in m.items()), step
+        clipped += norm > cfg.grad_clip_norm
+    assert clipped > 0  # the clip acts
+    for a, b in zip([*params, *ref.target_agents.parameters(), *ref.target_mixer.parameters()],
+                    [*lr.params, *lr.target_agents.parameters(), *lr.target_mixer.parameters()],
+                    strict=True):
+        assert torch.equal(a, b)
+
+
 @pytest.mark.parametrize("mixer", mixer_keys())
 def test_stacked_pair_matches_each_run_alone_offline(mixer, clinician_set):
     """200 updates (28 target copies, grad clipping active early) of two seeds stacked equal
@@ -64,7 +121,7 @@ def test_stacked_pair_matches_each_run_alone_offline(mixer, clinician_set):
     cfg = small(mixer)
     seeds = (3, 4)
     alone = [Learner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seed=s) for s in seeds]
-    stacked = StackedLearner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=seeds)
+    stacked = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=seeds)
     rngs_alone = [np.random.default_rng(s) for s in seeds]
     rngs_stacked = [np.random.default_rng(s) for s in seeds]
     clipped = 0
@@ -98,7 +155,7 @@ def test_a_run_that_sits_out_keeps_its_own_optimizer_step():
             next_state=rng.standard_normal((8, 3)), terminated=rng.random(8) < 0.2,
             truncated=np.zeros(8, bool))
 
-    stacked = StackedLearner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[0, 1])
+    stacked = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[0, 1])
     alone = [Learner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seed=s) for s in (0, 1)]
     before = stacked.flat[1].detach().clone()
     for _ in range(3):
@@ -123,11 +180,11 @@ def test_learner_round_trip_through_the_stack(tmp_path):
         last_actions=rng.integers(-1, 3, (8, 2)), reward=rng.standard_normal(8),
         next_state=rng.standard_normal((8, 3)), terminated=np.zeros(8, bool),
         truncated=np.zeros(8, bool))
-    st = StackedLearner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[5, 6])
+    st = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[5, 6])
     for _ in range(4):
         st.update([b, b])
     st.learner(1).save(tmp_path / "m.pt")
-    other = StackedLearner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[5, 6])
+    other = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[5, 6])
     other.load_run(1, Learner.load(tmp_path / "m.pt").state_dict())
     assert torch.equal(other.flat[1], st.flat[1]) and torch.equal(other.target_flat[1],
                                                                    st.target_flat[1])
@@ -150,7 +207,7 @@ def test_stacked_bcq_pair_matches_each_run_alone(mixer, last_action, clinician_s
                 bcq_last_action=last_action)
     seeds = (3, 4)
     alone = [Learner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seed=s) for s in seeds]
-    stacked = StackedLearner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=seeds)
+    stacked = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=seeds)
     rngs_alone = [np.random.default_rng(s) for s in seeds]
     rngs_stacked = [np.random.default_rng(s) for s in seeds]
     mask = torch.tensor([1.0, 0.0] * 8)
@@ -180,8 +237,8 @@ def test_stacked_bcq_pair_matches_each_run_alone(mixer, last_action, clinician_s
         for p, q in zip([*lr.params, *lr.behaviour.parameters()],
                         [*mine.params, *mine.behaviour.parameters()], strict=True):
             torch.testing.assert_close(p, q, rtol=1e-3, atol=1e-4)
-        want_opt = lr.behaviour_optimizer.state_dict()["state"]
-        got_opt = mine.behaviour_optimizer.state_dict()["state"]
+        want_opt = lr.state_dict()["behaviour_optimizer"]["state"]
+        got_opt = mine.state_dict()["behaviour_optimizer"]["state"]
         assert want_opt.keys() == got_opt.keys()
         for j in want_opt:
             assert float(want_opt[j]["step"]) == float(got_opt[j]["step"])
@@ -201,19 +258,19 @@ def test_stacked_bcq_round_trip(tmp_path):
         last_actions=rng.integers(-1, 3, (8, 2)), reward=rng.standard_normal(8),
         next_state=rng.standard_normal((8, 3)), terminated=np.zeros(8, bool),
         truncated=np.zeros(8, bool))
-    st = StackedLearner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[5, 6])
+    st = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[5, 6])
     for _ in range(4):
         st.update([b, b])
     st.learner(1).save(tmp_path / "m.pt")
-    other = StackedLearner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[5, 6])
+    other = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[5, 6])
     assert not torch.equal(other.b_flat[1], st.b_flat[1])
     other.load_run(1, Learner.load(tmp_path / "m.pt").state_dict())
     assert torch.equal(other.b_flat[1], st.b_flat[1]) and other.b_steps[1] == 4
     for k in ("exp_avg", "exp_avg_sq"):
         assert torch.equal(other._b_state[k][1], st._b_state[k][1])
     assert st.update([None, b])[1] == other.update([None, b])[1]
-    plain = StackedLearner(n_agents=2, n_actions=3, state_dim=3, config=small("qmix"),
-                           seeds=[5, 6])
+    plain = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=small("qmix"),
+                         seeds=[5, 6])
     with pytest.raises(ValueError, match="bcq_threshold"):
         plain.load_run(1, Learner.load(tmp_path / "m.pt").state_dict())
 
@@ -239,7 +296,7 @@ def test_stacked_pair_matches_each_run_alone_online(mixer):
         st = train_online(ToyBatchedEnv(2), lr, cases, cfgs[0],
                           generators=OnlineGenerators.from_seed(s), on_update=rows.append)
         want.append((rows, st))
-    stacked = StackedLearner(n_agents=2, n_actions=3, state_dim=3, config=lcfg, seeds=[3, 4])
+    stacked = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=lcfg, seeds=[3, 4])
     got: list[list[dict]] = [[], []]
     states = train_online_stacked([ToyBatchedEnv(2), ToyBatchedEnv(2)], stacked, cases, cfgs[0],
                                   generators=[OnlineGenerators.from_seed(s) for s in (3, 4)],
@@ -268,7 +325,7 @@ def test_one_joint_env_equals_one_env_per_run():
     lcfg = small("qmix")
     out = []
     for env in ([NoiselessToyEnv(2), NoiselessToyEnv(2)], NoiselessToyEnv(4)):
-        stacked = StackedLearner(n_agents=2, n_actions=3, state_dim=3, config=lcfg, seeds=[3, 4])
+        stacked = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=lcfg, seeds=[3, 4])
         rows: list[list[dict]] = [[], []]
         states = train_online_stacked(env, stacked, np.arange(6), cfg,
                                       generators=[OnlineGenerators.from_seed(s) for s in (3, 4)],
@@ -288,14 +345,37 @@ def offline_config(mixer: str = "cw_qmix", seed: int = 5) -> TrainConfig:
                        offline=OfflineConfig(n_updates=35, batch_size=16))
 
 
-def test_run_training_stacked_refuses_the_value_check(tmp_path, clinician_set):
-    """The value check is run_training's only: asking a stacked group for it is an error,
-    not a silently missing value_check.csv."""
-    ts, _ = clinician_set
-    cfgs = [dataclasses.replace(offline_config(seed=s), value_check_every=5) for s in (5, 6)]
-    with pytest.raises(ValueError, match="value_check_every"):
-        run_training_stacked(cfgs, [tmp_path / "a", tmp_path / "b"], transitions=ts,
-                             n_actions=3)
+@pytest.mark.parametrize("agent", ["mlp", "gru"])
+def test_stacked_value_check_and_gru_match_each_run_alone(tmp_path, clinician_set, agent):
+    """Stacked runs have what a run alone has: the value check (every 5 of 20 updates, its
+    own env per run) and GRU agents. Two seeds stacked write the value_check.csv and
+    metrics.csv of each seed trained alone, to float rounding (4 checks each, the columns
+    of VALUE_CHECK_COLUMNS), and the GRU runs' models load as RecurrentLearner."""
+    from vdmadrl.marl.recurrent import RecurrentLearner, load_learner, offline_dataset
+    from vdmadrl.marl.value_check import VALUE_CHECK_COLUMNS
+
+    ts, case_ids = clinician_set
+    lcfg = small("qmix", agent=agent, rnn_hidden=8, sequence_length=4, burn_in=1)
+    steps = np.concatenate([np.arange(n) for n in np.unique(case_ids, return_counts=True)[1]])
+    data = offline_dataset({**ts.arrays(), "caseid": case_ids, "step": steps}, lcfg)
+    cfgs = [TrainConfig(mode="offline", seed=s, tensorboard=False, learner=lcfg,
+                        value_check_every=5, value_check_cases=3,
+                        offline=OfflineConfig(n_updates=20, batch_size=8)) for s in (5, 6)]
+    stacked = run_training_stacked(cfgs, [tmp_path / "s5", tmp_path / "s6"], transitions=data,
+                                   n_actions=3, value_env=[ToyBatchedEnv(3), ToyBatchedEnv(3)],
+                                   value_case_ids=np.arange(6))
+    for cfg, res in zip(cfgs, stacked, strict=True):
+        alone = run_training(cfg, tmp_path / f"alone{cfg.seed}", transitions=data, n_actions=3,
+                             value_env=ToyBatchedEnv(3), value_case_ids=np.arange(6))
+        for name in ("value_check.csv", "metrics.csv"):
+            got, want = read_csv(res.out_dir / name), read_csv(alone.out_dir / name)
+            assert len(got) == len(want) == (4 if name == "value_check.csv" else 20)
+            for g, w in zip(got, want, strict=True):
+                assert close({k: float(v) for k, v in g.items()},
+                             {k: float(v) for k, v in w.items()}), (name, g, w)
+        assert list(read_csv(res.out_dir / "value_check.csv")[0]) == list(VALUE_CHECK_COLUMNS)
+        model = load_learner(res.out_dir / "model.pt")
+        assert isinstance(model, RecurrentLearner) == (agent == "gru")
 
 
 def test_run_training_stacked_writes_each_runs_files(tmp_path, clinician_set):
@@ -374,3 +454,49 @@ def test_stacked_online_resume_equals_uninterrupted(tmp_path):
                                                      strict=True))
         for name in ("metrics.csv", "episodes.csv"):
             assert read_csv(f.out_dir / name) == read_csv(d / name)
+
+
+def test_device_option_on_the_cpu(tmp_path, clinician_set):
+    """TrainConfig.device: "cpu" given explicitly trains what the default trains (the same
+    metrics.csv, byte for byte); a name that is no device is refused by the config, and a
+    GPU this machine lacks by train_device, naming the option, before a folder is made."""
+    from vdmadrl.marl.train import train_device
+
+    ts, _ = clinician_set
+    cfg = offline_config("qmix")
+    default = run_training(cfg, tmp_path / "default", transitions=ts, n_actions=3)
+    explicit = run_training(dataclasses.replace(cfg, device="cpu"), tmp_path / "cpu",
+                            transitions=ts, n_actions=3)
+    assert (default.out_dir / "metrics.csv").read_bytes() == \
+        (explicit.out_dir / "metrics.csv").read_bytes()
+    assert explicit.learner.device == torch.device("cpu")
+    with pytest.raises(ValueError, match="device must be"):
+        dataclasses.replace(cfg, device="gpu0")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match=r"device='cuda:1'.*no CUDA GPU"):
+            run_training(dataclasses.replace(cfg, device="cuda:1"), tmp_path / "gpu",
+                         transitions=ts, n_actions=3)
+        assert not (tmp_path / "gpu").exists()
+        with pytest.raises(ValueError, match="no CUDA GPU"):
+            train_device("cuda")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+@pytest.mark.parametrize("mixer", ["qmix", "cw_qmix", "qplex"])
+def test_a_gpu_run_matches_the_cpu_run(tmp_path, clinician_set, mixer):
+    """Two seeds stacked on the GPU against the same on the CPU: every metric within the
+    stacked tolerance over 35 updates, the saved models on the CPU and alike."""
+    ts, _ = clinician_set
+    cfgs = [offline_config(mixer, seed=s) for s in (5, 6)]
+    cpu = run_training_stacked(cfgs, [tmp_path / "c5", tmp_path / "c6"], transitions=ts,
+                               n_actions=3)
+    gpu = run_training_stacked([dataclasses.replace(c, device="cuda") for c in cfgs],
+                               [tmp_path / "g5", tmp_path / "g6"], transitions=ts, n_actions=3)
+    for c, g in zip(cpu, gpu, strict=True):
+        for w, x in zip(read_csv(c.out_dir / "metrics.csv"), read_csv(g.out_dir / "metrics.csv"),
+                        strict=True):
+            assert close({k: float(v) for k, v in w.items()}, {k: float(v) for k, v in x.items()})
+        model = Learner.load(g.out_dir / "model.pt")
+        for p, q in zip(model.params, c.learner.params, strict=True):
+            assert p.device.type == "cpu"
+            torch.testing.assert_close(p, q, rtol=1e-3, atol=1e-4)
