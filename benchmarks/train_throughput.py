@@ -479,6 +479,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
                     help="OW-QMIX's update (R stacked runs) without vs with the unread Q* pass")
     args = ap.parse_args(argv)
     if args.versus_torch is not None:
+        torch.set_num_threads(1)
         return versus_torch_main(args)
     if args.central_greedy is not None:
         torch.set_num_threads(1)

@@ -195,14 +195,18 @@ class StackedLearner:
             self._b_state, self.b_steps = b_state, b_steps
             self.b_flat_grad = torch.zeros_like(self.b_flat)
             self._b_leaves = _leaves(self._b_views(self.b_flat), self._b_views(self.b_flat_grad))
+        # each learner's modules: views of its rows, their .grad views of its gradient row
+        # (one run alone trains through its modules: backward accumulates there in place)
         for i, lr in enumerate(self._learners):
-            rows = ((self.flat, self._online, True), (self.target_flat, self._target, False))
-            for flat, names, grad in rows:
-                for n, v in self._views(flat[i:i + 1], names).items():
-                    _set_param(lr.nets, n, v[0], requires_grad=grad)
+            grads = self._views(self.flat_grad[i:i + 1], self._online)
+            for n, v in self._views(self.flat[i:i + 1], self._online).items():
+                _set_param(lr.nets, n, v[0], grad=grads[n][0])
+            for n, v in self._views(self.target_flat[i:i + 1], self._target).items():
+                _set_param(lr.nets, n, v[0], grad=None)
             if self._behaviour is not None:
+                b_grads = self._b_views(self.b_flat_grad[i:i + 1])
                 for n, v in self._b_views(self.b_flat[i:i + 1]).items():
-                    _set_param(lr.behaviour, n, v[0], requires_grad=True)
+                    _set_param(lr.behaviour, n, v[0], grad=b_grads[n][0])
             lr._core, lr._row = self, i
 
     def to(self, device: str | torch.device) -> StackedLearner:
@@ -305,14 +309,21 @@ class StackedLearner:
         return a[rows].cpu(), h2[rows].cpu()
 
     # ------------------------------------------------------------------ training
+    def _loss_kwargs(self) -> dict[str, Any]:
+        """The loss's keyword arguments but ``allowed`` (built once)."""
+        if "kwargs" not in self._fns:
+            self._fns["kwargs"] = {  # type: ignore[assignment]
+                "config": self.config, "mixer_cls": self.mixer_cls,
+                "avail_actions": self.avail_actions,
+                "joint": (self._learners[0].joint_actions().to(self.device)
+                          if self.config.cql_alpha > 0 else None)}
+        return self._fns["kwargs"]  # type: ignore[return-value]
+
     def _loss_fn(self, has_mask: bool) -> Callable[..., Any]:
-        """The per-run loss of ``(params, fields, allowed)``, batched over the rows."""
+        """The per-run loss of ``(params, fields, allowed)``, ``vmap``-ed over the rows."""
         key = ("loss", has_mask)
         if key not in self._fns:
-            kwargs = {"config": self.config, "mixer_cls": self.mixer_cls,
-                      "avail_actions": self.avail_actions,
-                      "joint": (self._learners[0].joint_actions().to(self.device)
-                                if self.config.cql_alpha > 0 else None)}
+            kwargs = self._loss_kwargs()
             batch_type = self._batch_type
 
             def one_run(params: dict[str, torch.Tensor], fields: dict[str, torch.Tensor],
@@ -321,18 +332,7 @@ class StackedLearner:
                                        {**kwargs, "allowed": allowed}, strict=False,
                                        tie_weights=False)
 
-            if self.n_runs == 1:  # row 0 itself: the plain kernels of one run alone
-                def one(params: dict[str, torch.Tensor], fields: dict[str, torch.Tensor],
-                        allowed: torch.Tensor | None) -> Any:
-                    loss, metrics = one_run({k: v[0] for k, v in params.items()},
-                                            {k: v[0] for k, v in fields.items()},
-                                            None if allowed is None else allowed[0])
-                    return loss.unsqueeze(0), {k: v.unsqueeze(0) for k, v in metrics.items()}
-
-                self._fns[key] = one
-            else:
-                self._fns[key] = vmap(one_run, in_dims=(
-                    0, 0, None if self._behaviour is None else 0))
+            self._fns[key] = vmap(one_run, in_dims=(0, 0, None if self._behaviour is None else 0))
         return self._fns[key]
 
     def _stack(self, full: list[Any]) -> dict[str, torch.Tensor]:
@@ -373,26 +373,31 @@ class StackedLearner:
         # numbers come from the same R-run kernels whoever takes part (resume is exact)
         full = [b if b is not None else batches[runs[0]] for b in batches]
         first = self._learners[0]
-        if len(full) == 1:
+        self.flat_grad.zero_()
+        if self.n_runs == 1:  # the learner's own modules (views of the row): plain kernels
             first._check_batch(full[0])
+            batch = _to(full[0], self.device)
+            fields = {f.name: getattr(batch, f.name) for f in dataclasses.fields(batch)}
+            allowed = (first.support(batch.next_state, batch.actions)
+                       if self._behaviour is not None else None)
+            loss, metrics = self._nets(batch, **self._loss_kwargs(), allowed=allowed)
+            loss, metrics = loss.unsqueeze(0), {k: v.unsqueeze(0) for k, v in metrics.items()}
         else:
             if len({len(b) for b in full}) != 1:
                 raise ValueError("every run's batch must have the same size")
             if len({type(b) for b in full}) != 1:
                 raise ValueError("every run's batch must be of one type")
-            fields0 = self._stack(full)
-            first._check_batch(type(full[0])(**{k: v.reshape(-1, *v.shape[2:]).cpu()
-                                                for k, v in fields0.items()}))
-        self._batch_type = type(full[0])
-        fields = self._stack(full)
-        has_mask = "mask" in fields
-        params = {**self._leaves, **self._views(self.target_flat, self._target)}
-        allowed = None
-        if self._behaviour is not None:  # BCQ's support at s' (before the behaviour step)
-            with torch.no_grad():
-                allowed = self._support(fields["next_state"], fields["actions"])
-        loss, metrics = self._loss_fn(has_mask)(params, fields, allowed)
-        self.flat_grad.zero_()
+            fields = self._stack(full)
+            first._check_batch(type(full[0])(**{k: v.reshape(-1, *v.shape[2:])
+                                                for k, v in fields.items()}))
+            self._batch_type = type(full[0])
+            params = {**self._leaves, **self._views(self.target_flat, self._target)}
+            allowed = None
+            if self._behaviour is not None:  # BCQ's support at s' (before the behaviour step)
+                with torch.no_grad():
+                    allowed = self._support(fields["next_state"], fields["actions"])
+            loss, metrics = self._loss_fn("mask" in fields and fields["mask"] is not None)(
+                params, fields, allowed)
         total = loss.sum() if len(runs) == self.n_runs else (loss * self._on(runs)).sum()
         with warnings.catch_warnings():  # the grads are strided views of flat_grad, by design
             warnings.filterwarnings("ignore", message="grad and param do not obey")
@@ -401,7 +406,7 @@ class StackedLearner:
         cols = {"loss": loss.detach(), **{k: metrics.pop(k) for k in
                                           ("td_loss", "q_tot_mean", "target_mean", "td_abs_mean")},
                 "grad_norm": grad_norm, **metrics}
-        if allowed is not None:
+        if self._behaviour is not None:
             cols.update(self._update_behaviour(runs, fields, allowed))
         values = {k: v.tolist() for k, v in cols.items()}
         out: list[dict[str, float] | None] = [None] * self.n_runs
@@ -411,8 +416,6 @@ class StackedLearner:
 
     def _support(self, state: torch.Tensor, last_actions: torch.Tensor) -> torch.Tensor:
         """Every run's BCQ support ``(R, B, N, K)`` at ``(state, last_actions) (R, B, ...)``."""
-        if self.n_runs == 1:
-            return self._learners[0].support(state[0], last_actions[0]).unsqueeze(0)
         if "support" not in self._fns:
             self._fns["support"] = vmap(self._support_one)
         return self._fns["support"](self._b_views(self.b_flat), state, last_actions)
@@ -422,30 +425,33 @@ class StackedLearner:
         """:meth:`Learner.update`'s behaviour step of the runs ``runs``: one cross-entropy
         step of each run's behaviour model on the recorded actions, clipped by its own norm,
         row-wise Adam. Returns every run's ``bcq_loss`` and ``bcq_support`` ``(R,)``."""
-        has_mask = "mask" in fields
-        key = ("behaviour", has_mask)
-        if key not in self._fns:
-            n_avail = self.avail_actions.sum()
+        self.b_flat_grad.zero_()
+        if self.n_runs == 1:  # the learner's own behaviour model (views of the row)
+            lr, m = self._learners[0], fields.get("mask")
+            bc = losses.bcq_behaviour_loss(lr.behaviour_logits(fields["state"],
+                                                               fields["last_actions"]),
+                                           fields["actions"], m)
+            frac = allowed.sum(dim=(1, 2)).to(fields["state"].dtype) / self.avail_actions.sum()
+            bc_loss, support = bc.unsqueeze(0), losses.masked_mean(frac, m).unsqueeze(0)
+        else:
+            has_mask = "mask" in fields
+            key = ("behaviour", has_mask)
+            if key not in self._fns:
+                n_avail = self.avail_actions.sum()
 
-            def one_run(b_params: dict[str, torch.Tensor], s: torch.Tensor, la: torch.Tensor,
-                        a: torch.Tensor, allowed: torch.Tensor, *mask: torch.Tensor) -> Any:
-                m = mask[0] if has_mask else None
-                frac = allowed.sum(dim=(1, 2)).to(s.dtype) / n_avail
-                return (losses.bcq_behaviour_loss(self._behaviour_logits_one(b_params, s, la), a, m),
-                        losses.masked_mean(frac, m).detach())
+                def one_run(b_params: dict[str, torch.Tensor], s: torch.Tensor, la: torch.Tensor,
+                            a: torch.Tensor, allowed: torch.Tensor, *mask: torch.Tensor) -> Any:
+                    m = mask[0] if has_mask else None
+                    frac = allowed.sum(dim=(1, 2)).to(s.dtype) / n_avail
+                    logits = self._behaviour_logits_one(b_params, s, la)
+                    return (losses.bcq_behaviour_loss(logits, a, m),
+                            losses.masked_mean(frac, m).detach())
 
-            if self.n_runs == 1:
-                def one(b_params: dict[str, torch.Tensor], *tensors: torch.Tensor) -> Any:
-                    bc, sup = one_run({k: v[0] for k, v in b_params.items()},
-                                      *(t[0] for t in tensors))
-                    return bc.unsqueeze(0), sup.unsqueeze(0)
-
-                self._fns[key] = one
-            else:
                 self._fns[key] = vmap(one_run)
-        mask = [fields["mask"]] if has_mask else []
-        bc_loss, support = self._fns[key](self._b_leaves, fields["state"], fields["last_actions"],
-                                          fields["actions"], allowed, *mask)
+            mask = [fields["mask"]] if has_mask else []
+            bc_loss, support = self._fns[key](self._b_leaves, fields["state"],
+                                              fields["last_actions"], fields["actions"],
+                                              allowed, *mask)
         self.b_flat_grad.zero_()
         total = bc_loss.sum() if len(runs) == self.n_runs else (bc_loss * self._on(runs)).sum()
         with warnings.catch_warnings():
@@ -639,6 +645,15 @@ class StackedLearner:
         steps[run] = int(entries[0]["step"])
 
 
+def _to(batch: Any, device: torch.device) -> Any:
+    """``batch`` (a dataclass of tensors) with its tensors on ``device``."""
+    if device.type == "cpu":
+        return batch
+    return dataclasses.replace(batch, **{
+        f.name: getattr(batch, f.name).to(device) for f in dataclasses.fields(batch)
+        if getattr(batch, f.name) is not None})
+
+
 def _unchecked(batch_type: type, fields: dict[str, torch.Tensor]) -> Any:
     """A batch of ``batch_type`` (a dataclass) from ``fields`` without its ``__post_init__``
     checks (they read values, which ``vmap`` cannot; the core checked the batches before)."""
@@ -695,11 +710,16 @@ def _leaves(views: dict[str, torch.Tensor], grads: dict[str, torch.Tensor]
     return views
 
 
-def _set_param(root: nn.Module, name: str, value: torch.Tensor, *, requires_grad: bool) -> None:
-    """Make ``root``'s parameter ``name`` the tensor ``value`` (a view of a core row)."""
+def _set_param(root: nn.Module, name: str, value: torch.Tensor, *,
+               grad: torch.Tensor | None) -> None:
+    """Make ``root``'s parameter ``name`` the tensor ``value`` (a view of a core row); with
+    ``grad`` (a view of the gradient row) it is trained, and its ``.grad`` is ``grad``."""
     path, _, attr = name.rpartition(".")
     module = root.get_submodule(path) if path else root
-    module._parameters[attr] = nn.Parameter(value, requires_grad=requires_grad)
+    param = nn.Parameter(value, requires_grad=grad is not None)
+    if grad is not None:
+        param.grad = grad
+    module._parameters[attr] = param
 
 
 def _cpu_state(module: nn.Module) -> dict[str, torch.Tensor]:
