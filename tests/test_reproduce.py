@@ -113,3 +113,24 @@ def test_nested_settings_override_the_preset():
         resolve("smoke", settings=['mixers=["vdn","qmx"]'])
     with pytest.raises(ValueError, match="a section"):
         resolve("smoke", settings=["train=3"])
+
+
+def test_a_moved_run_folder_is_current_and_an_edited_output_reruns(smoke, tmp_path):
+    """The smoke run copied to another parent folder is current there (its stage keys hold
+    no absolute path): every stage is skipped but the evaluation whose ``case_metrics.csv``
+    was cut in half in the copy, which reruns and restores the file (issue 25, item 4)."""
+    import shutil
+
+    out, _ = smoke
+    moved = tmp_path / "elsewhere" / "run"
+    shutil.copytree(out, moved)
+    cm = moved / "eval" / "general" / "case_metrics.csv"
+    whole = cm.read_text()
+    cm.write_text(whole[: len(whole) // 2])
+    res = CliRunner().invoke(app, ["reproduce", "--preset", "smoke", "--out", str(moved),
+                                   "--jobs", "2"])
+    assert res.exit_code == 0, res.output
+    ran = [line.split(":")[0].strip() for line in res.output.splitlines()
+           if re.match(r"\s*[a-z-]+[a-z0-9-]*: +[0-9.]+ s$", line)]
+    assert ran == ["evaluate-general"], res.output
+    assert cm.read_text() == whole

@@ -3,10 +3,16 @@ executor that runs independent stages in parallel (a process pool or Ray).
 
 A :class:`Stage` is a top-level function (so a worker process can import it), the keyword
 arguments it is called with (its inputs: paths and configs), the files it writes and the
-stages whose outputs it reads. A stage is *current* when its outputs exist and its stamp
-(``ROOT/.stamps/<name>.json``) records the same key: a hash of its function, its arguments
-and the keys of the stages it reads. Changing a setting therefore reruns that stage and
-everything downstream of it, and nothing else. :meth:`StageRunner.run` runs one stage in
+stages whose outputs it reads. A stage is *current* when its stamp
+(``ROOT/.stamps/<name>.json``) records the same key, a hash of its function, its arguments
+and the keys of the stages it reads, and its outputs are still what it wrote: the stamp
+holds a SHA-256 digest of every output (a folder's: of the files in it), checked before the
+stage is skipped, so an output edited, truncated or removed since reruns its stage (and, its
+key being the same, only the stages downstream whose own outputs it changes). Changing a
+setting reruns that stage and everything downstream of it, and nothing else. Paths inside
+``ROOT`` enter the key relative to it (:func:`relative_to_root`): a finished run folder that
+is moved or copied stays current. A stamp that cannot be read (damaged, foreign, of another
+shape) is a stage that is not current, with a warning naming it, never an error. :meth:`StageRunner.run` runs one stage in
 this process (with a progress callback when the stage takes one);
 :meth:`StageRunner.run_parallel` runs independent stages through the executor. Both stamp
 the same way, so a rerun skips a training run exactly as it skips a dataset.
@@ -28,6 +34,7 @@ import hashlib
 import inspect
 import json
 import logging
+import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass, replace
@@ -38,7 +45,8 @@ from vdmadrl.io import write_json
 
 log = logging.getLogger(__name__)
 
-__all__ = ["EXECUTORS", "Stage", "StageRunner", "plain", "run_jobs", "stable_hash"]
+__all__ = ["EXECUTORS", "Stage", "StageRunner", "digest", "plain", "relative_to_root", "run_jobs",
+           "stable_hash"]
 
 EXECUTORS: tuple[str, ...] = ("process", "ray")
 """Where parallel stages run: a local process pool, or Ray (the ``ray`` extra)."""
@@ -92,6 +100,71 @@ def stable_hash(obj: Any) -> str:
     dataclass fields at their defaults are left out (:func:`_non_default`)."""
     return hashlib.sha256(json.dumps(_non_default(obj), sort_keys=True,
                                      default=str).encode()).hexdigest()[:16]
+
+
+ROOT_MARK = "$ROOT"
+"""How a path inside the output folder is written in a stage key (:func:`relative_to_root`)."""
+
+
+def relative_to_root(x: Any, root: str | os.PathLike[str]) -> Any:
+    """``x`` with every path inside ``root`` (a :class:`~pathlib.Path`, or a string holding a
+    path separator) written as ``"$ROOT/<relative path>"``; anything else as it is.
+
+    A stage's key is computed from this, so that it depends on what is inside the output
+    folder, not on where the folder is (``demo/data/general.parquet`` and
+    ``/moved/demo/data/general.parquet`` are the same input of a run in ``demo`` or in
+    ``/moved/demo``).
+
+    >>> relative_to_root({"out": Path("/runs/demo/data/g.parquet"), "n": 3}, "/runs/demo")
+    {'out': '$ROOT/data/g.parquet', 'n': 3}
+    """
+    base = os.path.abspath(root)
+
+    def rel(p: str) -> str | None:
+        full = os.path.abspath(p)
+        if full == base:
+            return ROOT_MARK
+        if full.startswith(base + os.sep):
+            return ROOT_MARK + "/" + Path(os.path.relpath(full, base)).as_posix()
+        return None
+
+    def walk(v: Any) -> Any:  # configs (dataclasses) hold no paths: left as they are
+        if isinstance(v, Path):
+            r = rel(str(v))
+            return v if r is None else r
+        if isinstance(v, str) and os.sep in v:
+            r = rel(v)
+            return v if r is None else r
+        if isinstance(v, Mapping):
+            return {k: walk(w) for k, w in v.items()}
+        if isinstance(v, list):
+            return [walk(w) for w in v]
+        if isinstance(v, tuple):
+            return tuple(walk(w) for w in v)
+        return v
+
+    return walk(x)
+
+
+def digest(path: str | os.PathLike[str]) -> str | None:
+    """SHA-256 (hex, 16 digits) of a file's bytes, or of a folder's files (their paths
+    relative to it and their digests, hidden files left out: temporary files and marks);
+    None when ``path`` does not exist."""
+    path = Path(path)
+    if path.is_file():
+        h = hashlib.sha256()
+        with path.open("rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+        return h.hexdigest()[:16]
+    if path.is_dir():
+        h = hashlib.sha256(b"folder")
+        for p in sorted(path.rglob("*")):
+            rel = p.relative_to(path)
+            if p.is_file() and not any(part.startswith(".") for part in rel.parts):
+                h.update(f"{rel.as_posix()}\0{digest(p)}\n".encode())
+        return h.hexdigest()[:16]
+    return None
 
 
 @dataclass(frozen=True)
@@ -155,6 +228,9 @@ class StageRunner:
     n_workers: int = 1
     progress: Progress | None = None
     keys: dict[str, str] = field(default_factory=dict)
+    legacy_keys: dict[str, str] = field(default_factory=dict)
+    """The keys the stages would have had before paths entered them relative to ``root``
+    (a stamp of that form, without output digests, is adopted once: :meth:`_current`)."""
     timings: dict[str, float] = field(default_factory=dict)
     facts: dict[str, dict] = field(default_factory=dict)
     skipped: list[str] = field(default_factory=list)
@@ -169,32 +245,81 @@ class StageRunner:
         return self.root / ".stamps" / f"{name}.json"
 
     def key(self, stage: Stage) -> str:
-        """The stage's key: its function, arguments and upstream keys."""
+        """The stage's key: its function, arguments (paths inside ``root`` relative to it:
+        :func:`relative_to_root`) and upstream keys."""
         missing = [a for a in stage.after if a not in self.keys]
         if missing:
             raise ValueError(f"stage {stage.name!r} runs after {missing}, which have not run")
         fn = f"{stage.fn.__module__}.{stage.fn.__qualname__}"
-        return stable_hash({"fn": fn, "kwargs": stage.kwargs,
+        return stable_hash({"fn": fn, "kwargs": relative_to_root(dict(stage.kwargs), self.root),
                             "after": [self.keys[a] for a in stage.after]})
 
-    def _current(self, stage: Stage, key: str) -> bool:
+    def _legacy_key(self, stage: Stage) -> str:
+        """The key of the stamps written before :func:`relative_to_root` (absolute paths)."""
+        fn = f"{stage.fn.__module__}.{stage.fn.__qualname__}"
+        return stable_hash({"fn": fn, "kwargs": stage.kwargs,
+                            "after": [self.legacy_keys.get(a, "") for a in stage.after]})
+
+    def _outputs(self, stage: Stage) -> dict[str, str | None]:
+        """``{output (relative to root where inside it): digest}`` of the stage's outputs."""
+        return {str(relative_to_root(Path(p), self.root)): digest(p) for p in stage.outputs}
+
+    def _read_stamp(self, stage: Stage) -> dict | None:
+        """The stage's stamp, or None when there is none or it cannot be read (a warning
+        names the file: a damaged stamp is a stage that is not current)."""
         stamp = self._stamp(stage.name)
-        if self.force or not stamp.exists() or not all(Path(p).exists() for p in stage.outputs):
+        if not stamp.exists():
+            return None
+        try:
+            saved = json.loads(stamp.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            log.warning("stage %s: its stamp %s cannot be read (%s); the stage reruns",
+                        stage.name, stamp, type(exc).__name__)
+            return None
+        if not isinstance(saved, dict) or not isinstance(saved.get("key"), str):
+            log.warning("stage %s: its stamp %s is not a stage stamp; the stage reruns",
+                        stage.name, stamp)
+            return None
+        return saved
+
+    def _current(self, stage: Stage, key: str) -> bool:
+        legacy = self.legacy_keys[stage.name] = self._legacy_key(stage)
+        saved = None if self.force else self._read_stamp(stage)
+        if saved is None or not all(Path(p).exists() for p in stage.outputs):
             return False
-        saved = json.loads(stamp.read_text())
-        if saved.get("key") != key:
+        facts = saved.get("facts", {})
+        facts = facts if isinstance(facts, dict) else {}
+        try:
+            seconds = float(saved.get("seconds", 0.0))
+        except (TypeError, ValueError):
+            seconds = 0.0
+        outputs = self._outputs(stage)
+        if saved["key"] == key:
+            recorded = saved.get("outputs")
+            if recorded != outputs:
+                changed = sorted(o for o in outputs if not isinstance(recorded, dict)
+                                 or recorded.get(o) != outputs[o])
+                log.warning("stage %s: its outputs changed since it ran (%s); the stage reruns",
+                            stage.name, ", ".join(changed) or "stamp without digests")
+                return False
+        elif saved["key"] == legacy and "outputs" not in saved:
+            # written before stamps held digests and relative paths: adopted as they are, once
+            log.info("stage %s: stamp of an earlier version adopted", stage.name)
+            self._record(stage, key, facts, seconds)
+        else:
             return False
         log.info("stage %s is current, skipped", stage.name)
         self.keys[stage.name] = key
-        self.timings[stage.name] = float(saved.get("seconds", 0.0))
-        self.facts[stage.name] = saved.get("facts", {})
+        self.timings[stage.name] = seconds
+        self.facts[stage.name] = facts
         self.skipped.append(stage.name)
         return True
 
     def _record(self, stage: Stage, key: str, facts: dict, seconds: float) -> None:
         stamp = self._stamp(stage.name)
         stamp.parent.mkdir(parents=True, exist_ok=True)
-        write_json(stamp, {"key": key, "seconds": seconds, "facts": facts})  # whole or not at all
+        write_json(stamp, {"key": key, "seconds": seconds, "facts": facts,  # whole or not at all
+                           "outputs": self._outputs(stage)})
         self.keys[stage.name] = key
         self.timings[stage.name] = seconds
         self.facts[stage.name] = facts
