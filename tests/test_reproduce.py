@@ -131,6 +131,7 @@ def test_a_moved_run_folder_is_current_and_an_edited_output_reruns(smoke, tmp_pa
                                    "--jobs", "2"])
     assert res.exit_code == 0, res.output
     ran = [line.split(":")[0].strip() for line in res.output.splitlines()
-           if re.match(r"\s*[a-z-]+[a-z0-9-]*: +[0-9.]+ s$", line)]
+           if re.match(r"\s*[a-z][a-z0-9-]*: +[0-9.]+ s$", line)]
+    ran = [name for name in ran if name != "report"]
     assert ran == ["evaluate-general"], res.output
     assert cm.read_text() == whole

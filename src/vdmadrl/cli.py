@@ -319,7 +319,7 @@ def train_cmd(
 
     from vdmadrl.commands import train_run
     from vdmadrl.config import override, resolve
-    from vdmadrl.io import check_writable
+    from vdmadrl.io import check_writable, folder_lock
 
     _at_least(1, batch_cases=batch_cases)
     _at_least(0, seed=seed, cql_alpha=cql_alpha)
@@ -340,8 +340,9 @@ def train_cmd(
         bar.n = done
         bar.set_postfix({k: f"{v:.3g}" for k, v in info.items() if isinstance(v, float)}, refresh=True)
 
-    res = train_run(data, sim, out, mixer=mixer, mode=mode, seed=seed, config=cfg,
-                    batch_cases=batch_cases, resume=resume, progress=progress)
+    with folder_lock(out):  # one run per folder: a second `train --out` refuses
+        res = train_run(data, sim, out, mixer=mixer, mode=mode, seed=seed, config=cfg,
+                        batch_cases=batch_cases, resume=resume, progress=progress)
     if bar is not None:
         bar.close()
     typer.echo(f"{res.n_updates} updates, {res.env_steps} env steps; run: {out}")

@@ -14,6 +14,12 @@ target's name, never half a file that the next stage would read as valid; at wor
 
 The readers (:func:`read_json`, :func:`load_torch`) turn a truncated or foreign file into one
 ``ValueError`` naming the file, instead of the parser's own exception.
+
+A folder that a long command writes has one owner at a time: :func:`folder_lock` holds an
+operating-system lock on ``FOLDER/.vdmadrl.lock`` (which records the owner's PID, host, start
+time and command) for as long as the command runs. A second command on the same folder
+refuses with :class:`FolderInUse`, naming the owner. The lock dies with its process, however
+it ends (a kill included), so a lock file left by a killed run never blocks the next one.
 """
 
 from __future__ import annotations
@@ -21,15 +27,21 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import socket
+import sys
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 __all__ = [
+    "LOCK_FILE",
+    "FolderInUse",
     "atomic_path",
     "check_writable",
     "damaged",
+    "folder_lock",
     "load_torch",
     "read_json",
     "save_torch",
@@ -181,3 +193,85 @@ def check_writable(path: str | os.PathLike[str], *, folder: bool = False) -> Pat
         reason = exc.strerror or str(exc)
         raise type(exc)(f"cannot write to {target}: {reason}") from None
     return path
+
+
+LOCK_FILE = ".vdmadrl.lock"
+"""The lock file of a folder owned by a running command (:func:`folder_lock`)."""
+
+
+class FolderInUse(OSError):
+    """Another running command owns the folder (:func:`folder_lock`)."""
+
+
+def _try_lock(fd: int) -> bool:
+    """An exclusive, non-blocking lock on the open file ``fd``; False when another process
+    holds one. The operating system releases it when the process ends, however it ends."""
+    try:
+        import fcntl
+    except ImportError:  # Windows
+        import msvcrt
+
+        try:
+            msvcrt.locking(fd, msvcrt.LK_NBLCK, 1)
+        except OSError:
+            return False
+        return True
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    return True
+
+
+def _owner(path: Path) -> str:
+    """The owner a lock file records, in words (``"pid 12 on host h since ... (cmd)"``)."""
+    try:
+        rec = json.loads(path.read_text(encoding="utf-8"))
+        when = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(float(rec["started"])))
+        return f"pid {int(rec['pid'])} on {rec['host']}, since {when}: {rec['command']}"
+    except (OSError, ValueError, KeyError, TypeError):
+        return "its owner's record is being written or is unreadable"
+
+
+@contextmanager
+def folder_lock(folder: str | os.PathLike[str], *, option: str = "--out") -> Iterator[Path]:
+    """Own ``folder`` (created if needed) while the body runs; yields the lock file's path.
+
+    The lock is an operating-system lock (``flock``) on ``folder/.vdmadrl.lock``; the file
+    records this process (PID, host, start time, command line) for the message another
+    command gets. A lock whose process is dead (killed, crashed, its machine rebooted) does
+    not block: the operating system released it with the process, and the file it left is
+    taken over. The file is removed when the body ends.
+
+    Raises:
+        FolderInUse: another running process owns ``folder`` (the message names it, and
+            ``option``, the command-line option that chose the folder).
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / LOCK_FILE
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        if not _try_lock(fd):
+            os.close(fd)
+            raise FolderInUse(f"{folder} is in use by another vdmadrl command ({_owner(path)}); "
+                              f"wait for it to end, or give another {option}")
+        try:  # the file may have been removed by its previous owner between open and lock
+            same = os.fstat(fd).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        record = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(),
+                  "command": " ".join([os.path.basename(sys.argv[0]), *sys.argv[1:]])}
+        os.ftruncate(fd, 0)
+        os.write(fd, (json.dumps(record) + "\n").encode("utf-8"))
+        yield path
+    finally:
+        try:
+            path.unlink()  # while still locked: a waiting opener sees another inode and retries
+        except OSError:
+            pass
+        os.close(fd)

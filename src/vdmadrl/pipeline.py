@@ -512,12 +512,26 @@ def reproduce(config, out: str | Path, *, source: str | Path | None = None, forc
         source: a VitalDB source ("vitaldb" or a folder) instead of the synthetic cohort.
         force: rerun every stage even when current.
         progress: ``progress(stage, done, total)`` for long stages.
+
+    ``out`` has one owner: while this runs, another `reproduce` into it refuses
+    (:func:`vdmadrl.io.folder_lock`; a lock left by a killed run does not block).
+
+    Raises:
+        vdmadrl.io.FolderInUse: another running command owns ``out``.
     """
+    from vdmadrl.io import folder_lock
+
+    out = Path(out)
+    with folder_lock(out):
+        return _reproduce(config, out, source=source, force=force, progress=progress)
+
+
+def _reproduce(config, out: Path, *, source: str | Path | None, force: bool,
+               progress: Callable[[str, int, int], None] | None) -> ReproduceResult:
+    """:func:`reproduce` in the folder it owns."""
     import torch
 
     torch.set_num_threads(1)  # parallelism comes from worker processes, one per core
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     plan = seed_plan(config)
     write_json(out / "config.json", {**plain(config), "resolved_seeds": plan.to_dict()})
     runner = StageRunner(out, force=force, executor=config.executor,
