@@ -24,9 +24,11 @@ it ends (a kill included), so a lock file left by a killed run never blocks the 
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import secrets
+import shutil
 import socket
 import sys
 import time
@@ -41,6 +43,7 @@ __all__ = [
     "atomic_path",
     "check_writable",
     "damaged",
+    "disk_full",
     "folder_lock",
     "load_torch",
     "read_json",
@@ -59,20 +62,51 @@ def _fsync(path: Path) -> None:
         os.close(fd)
 
 
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+"""The ``errno`` values of a write that found no space (a full disk, a user's quota)."""
+
+
+def disk_full(path: str | os.PathLike[str], exc: OSError) -> OSError:
+    """The error for ``exc``, a write of ``path`` that found no space: it names the file, its
+    folder's free space and what to do (the finished stages are kept). Other errors are
+    returned as they are."""
+    if exc.errno not in DISK_FULL:
+        return exc
+    path = Path(path)
+    try:
+        free = f"{shutil.disk_usage(path.parent).free / 1e6:.0f} MB free there now"
+    except OSError:
+        free = "its free space unknown"
+    return OSError(exc.errno, f"no space left on the disk while writing {path} ({free}); "
+                              "free some space and rerun the same command (what was finished "
+                              "is kept)")
+
+
+def _temporary_name(path: Path) -> Path:
+    """The hidden temporary file next to ``path`` that :func:`atomic_path` writes."""
+    return path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp{path.suffix}")
+
+
 @contextmanager
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; on success it replaces ``path`` atomically.
 
     The temporary name keeps ``path``'s suffix (writers such as XGBoost pick the format by
-    it). If the body raises, the temporary file is removed and ``path`` is left as it was.
-    The folder must exist.
+    it). If the body raises, the temporary file is removed and ``path`` is left as it was;
+    a full disk (or quota) raises ``OSError`` (``ENOSPC``) naming ``path`` and saying so
+    (:func:`disk_full`). The folder must exist.
     """
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp{path.suffix}")
+    tmp = _temporary_name(path)
     try:
         yield tmp
         _fsync(tmp)
         os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if exc.errno in DISK_FULL:
+            raise disk_full(path, exc) from None
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -119,8 +153,10 @@ def save_torch(obj: Any, path: str | os.PathLike[str]) -> Path:
     """``torch.save(obj)`` to ``path`` atomically; returns the path."""
     import torch
 
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+    with atomic_path(path) as tmp, tmp.open("wb") as fh:
+        # through a Python file: a full disk is an OSError (ENOSPC), which atomic_path names,
+        # not torch's "[enforce fail at inline_container.cc ...]"
+        torch.save(obj, fh)
     return Path(path)
 
 

@@ -61,11 +61,13 @@ def synth_stage(out: Path, *, department: str, n_cases: int, seed: int,
                 caseend_range_s: tuple[float, float] | None, first_caseid: int = 1,
                 n_jobs: int | None = None, progress: Progress | None = None) -> dict:
     """The synthetic cohort of one department (``out/cases.csv``, ``.vital`` files,
-    ``true_patients.parquet``)."""
+    ``true_patients.parquet``). ``out`` is this run's own folder (``OUT/cohort/<department>``):
+    whatever is in it is replaced, a cohort stopped half-way by earlier code included."""
     from vdmadrl.physiology.synth import synthesize
 
     summary = synthesize(out, department, n_cases, seed, progress=progress, n_jobs=n_jobs,
-                         caseend_range_s=caseend_range_s, first_caseid=first_caseid)
+                         caseend_range_s=caseend_range_s, first_caseid=first_caseid,
+                         overwrite=True)
     return {"cases": n_cases, "seconds": summary.elapsed_s, "faults": summary.faults,
             "arterial_line": summary.n_arterial_line}
 

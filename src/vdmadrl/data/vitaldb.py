@@ -288,6 +288,9 @@ class LocalSource:
         self.root = Path(root)
         if not self.root.is_dir():
             raise FileNotFoundError(f"source folder {self.root} does not exist")
+        from vdmadrl.physiology.synth import check_complete
+
+        check_complete(self.root)  # never half a synthetic cohort
         self.name = str(self.root)
         self._clinical_path = Path(clinical) if clinical else self._find_clinical()
         self._files: dict[int, Path] | None = None

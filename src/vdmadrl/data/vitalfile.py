@@ -45,6 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vdmadrl.io import write_bytes
+
 __all__ = [
     "FILE_PROBLEMS",
     "VITALDB_DTSTART",
@@ -236,7 +238,7 @@ def write_vital(
         parts.append(_packet(6, struct.pack("<BH", 5, len(recs)) + tids.tobytes()))
 
     data = gzip.compress(b"".join(parts), compresslevel=compresslevel, mtime=0)
-    path.write_bytes(data)
+    write_bytes(path, data)  # whole or not at all: a kill mid-write leaves no half file
     return path
 
 

@@ -15,6 +15,13 @@
 * ``DIR/synth.json``: what was generated (seed, department, counts, settings) and the
   VitalDB attribution.
 
+**A stopped cohort**: every file is written whole or not at all (:mod:`vdmadrl.io`), and a
+mark, ``DIR/.synth-partial.json``, is written before the first of them and removed after
+``synth.json``, the last. A run killed (or stopped by a full disk) while it writes leaves the
+mark, so the folder stays recognisably this module's: the same command redoes the cohort
+(its files are deleted first), and a reader of the folder refuses it as unfinished
+(:func:`check_complete`) instead of reading half a cohort.
+
 Calibration source: ``cohort_summary.json`` (aggregate statistics of VitalDB's adult TIVA
 cases; Lee HC et al., VitalDB, a high-fidelity multi-parameter vital signs database in
 surgical patients, Sci Data 2022;9:279, doi:10.1038/s41597-022-01411-5; CC BY-NC-SA 4.0).
@@ -50,6 +57,7 @@ import pandas as pd
 
 from vdmadrl.data.dataset import DEPARTMENTS
 from vdmadrl.data.vitalfile import VITALDB_DTSTART
+from vdmadrl.io import atomic_path, write_json, write_text
 from vdmadrl.physiology.batches import (
     CHUNK_CASES,
     Batch,
@@ -79,6 +87,7 @@ __all__ = [
     "SynthPreset",
     "SynthSummary",
     "build_cohort",
+    "check_complete",
     "load_true_patients",
     "regenerate_tracks",
     "synthesize",
@@ -265,8 +274,9 @@ def synthesize(
             the batches, which depend on this and the cohort, never on ``n_jobs``).
         overwrite: delete case files and tables already in ``out_dir`` even when no
             ``synth.json`` says this module wrote them. A cohort written by
-            :func:`synthesize` (its ``synth.json`` says so) is always replaced (its case
-            files and tables are deleted first, so two cohorts never mix); anything else
+            :func:`synthesize` (its ``synth.json`` says so, or the mark of a run stopped
+            while writing it: module docstring) is always replaced (its case files, tables
+            and temporary files are deleted first, so two cohorts never mix); anything else
             that looks like case data (``cases.csv``, ``<digits>.vital``; e.g. a local
             copy of VitalDB) is never deleted without ``overwrite``.
         first_caseid: the first case id (see :func:`build_cohort`).
@@ -291,13 +301,17 @@ def synthesize(
         raise ValueError(f"chunk_cases must be >= 1, got {chunk_cases}")
     out = Path(out_dir)
     _prepare_folder(out, overwrite)
+    write_json(out / PARTIAL_MARK, {"generator": _GENERATOR, "department": department,
+                                    "n_cases": int(n_cases), "seed": int(seed)})
     if progress:
         progress(0, n_cases)
     table, cohort = build_cohort(department, n_cases, seed, summary=summary,
                                  caseend_range_s=caseend_range_s, device=device,
                                  first_caseid=first_caseid)
-    table.to_csv(out / "cases.csv", index=False)
-    cohort.to_parquet(out / "true_patients.parquet", index=False)
+    with atomic_path(out / "cases.csv") as tmp:
+        table.to_csv(tmp, index=False)
+    with atomic_path(out / "true_patients.parquet") as tmp:
+        cohort.to_parquet(tmp, index=False)
 
     batches = make_batches(out, int(seed), cohort, device, chunk_cases)
     # longest batches first, so the last worker does not start a long batch alone
@@ -316,6 +330,7 @@ def synthesize(
         faults={str(k): int(v) for k, v in faults.items() if k},
     )
     _write_synth_json(out, summary_out, device, chunk_cases, caseend_range_s)
+    (out / PARTIAL_MARK).unlink()  # the cohort is whole
     log.info("synthesized %d %s cases (%.0f recording hours) in %.1f s with %d workers",
              n_cases, department, summary_out.recording_h, summary_out.elapsed_s, workers)
     return summary_out
@@ -337,7 +352,7 @@ def _write_synth_json(out: Path, summary: SynthSummary, device: DeviceConfig, ch
         "caseend_range_s": list(caseend_range_s) if caseend_range_s else None,
         "attribution": _ATTRIBUTION,
     }
-    (out / "synth.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n", encoding="utf-8")
+    write_text(out / "synth.json", json.dumps(meta, indent=1, sort_keys=True) + "\n")
 
 
 def _write_cases(batches: list[Batch], workers: int, n_cases: int,
@@ -369,13 +384,35 @@ def _write_case_tables(out: Path, results: list[dict[str, Any]]) -> None:
     trks = pd.DataFrame(
         [(r["caseid"], name, _tid(r["caseid"], name)) for r in results for name in r["tracks"]],
         columns=["caseid", "tname", "tid"])
-    trks.to_csv(out / "trks.csv", index=False)
+    with atomic_path(out / "trks.csv") as tmp:
+        trks.to_csv(tmp, index=False)
     stats = pd.DataFrame([{"caseid": r["caseid"], **r["stats"]} for r in results])
-    stats.to_csv(out / "case_stats.csv", index=False)
+    with atomic_path(out / "case_stats.csv") as tmp:
+        stats.to_csv(tmp, index=False)
 
 
 _GENERATOR = "vdmadrl.physiology.synth"
 _OUTPUT_FILES = ("cases.csv", "trks.csv", "true_patients.parquet", "synth.json", "case_stats.csv")
+PARTIAL_MARK = ".synth-partial.json"
+"""In a cohort folder while :func:`synthesize` writes it (removed when the cohort is whole)."""
+
+
+def _ours(out: Path) -> bool:
+    """Whether ``out`` holds a cohort of this module, whole (its ``synth.json`` says so) or
+    stopped while it was written (the mark :data:`PARTIAL_MARK` is there)."""
+    for name in ("synth.json", PARTIAL_MARK):
+        try:
+            meta = json.loads((out / name).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        if isinstance(meta, dict) and meta.get("generator") == _GENERATOR:
+            return True
+    return False
+
+
+def _is_temporary(p: Path) -> bool:
+    """A temporary file that :func:`vdmadrl.io.atomic_path` left (a run killed mid-write)."""
+    return p.name.startswith(".") and ".tmp" in p.name and p.is_file()
 
 
 def _prepare_folder(out: Path, overwrite: bool) -> None:
@@ -384,22 +421,32 @@ def _prepare_folder(out: Path, overwrite: bool) -> None:
     out.mkdir(parents=True, exist_ok=True)
     old = [p for p in out.iterdir()
            if p.name in _OUTPUT_FILES or (p.suffix == ".vital" and p.stem.isdigit())]
-    if not old:
-        return
-    ours = False
-    meta = out / "synth.json"
-    if meta.is_file():
-        try:
-            ours = json.loads(meta.read_text(encoding="utf-8")).get("generator") == _GENERATOR
-        except (ValueError, AttributeError):
-            ours = False
-    if not (ours or overwrite):
+    ours = _ours(out)
+    if old and not (ours or overwrite):
         raise FileExistsError(
             f"{out} holds case data that synthesize() did not write ({len(old)} files such as "
-            f"{old[0].name}); choose another folder or pass overwrite=True to delete them")
-    log.info("replacing the %d cohort files in %s", len(old), out)
+            f"{old[0].name}); choose another folder, or replace them with `vdmadrl data synth "
+            f"--overwrite` (Python: overwrite=True)")
+    if ours:  # the temporary files of a run killed mid-write go too
+        old += [p for p in out.iterdir() if _is_temporary(p)]
+    if old:
+        log.info("replacing the %d cohort files in %s", len(old), out)
     for p in old:
         p.unlink()
+
+
+def check_complete(folder: str | os.PathLike[str]) -> None:
+    """Refuse a cohort folder that :func:`synthesize` did not finish writing.
+
+    Raises:
+        ValueError: ``folder`` holds the mark of a cohort being written (or stopped while
+            it was: killed, a full disk); the message says to rerun the command that wrote it.
+    """
+    mark = Path(folder) / PARTIAL_MARK
+    if mark.exists():
+        raise ValueError(f"{folder} holds a synthetic cohort that was not finished ({mark.name} "
+                         "is there: its run was stopped or is still running); rerun the command "
+                         "that wrote it (`vdmadrl data synth` or `vdmadrl reproduce`) to redo it")
 
 
 _ATTRIBUTION = (
@@ -431,6 +478,7 @@ def load_true_patients(out_dir: str | os.PathLike[str]) -> pd.DataFrame:
 
 def _saved_run(out_dir: Path) -> tuple[int, pd.DataFrame, DeviceConfig, int]:
     meta_path = out_dir / "synth.json"
+    check_complete(out_dir)
     if not meta_path.exists():
         raise FileNotFoundError(f"{meta_path} does not exist; is {out_dir} a folder written by synthesize()?")
     meta = json.loads(meta_path.read_text(encoding="utf-8"))
