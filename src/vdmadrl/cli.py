@@ -340,11 +340,13 @@ def train_cmd(
         bar.n = done
         bar.set_postfix({k: f"{v:.3g}" for k, v in info.items() if isinstance(v, float)}, refresh=True)
 
-    with folder_lock(out):  # one run per folder: a second `train --out` refuses
-        res = train_run(data, sim, out, mixer=mixer, mode=mode, seed=seed, config=cfg,
-                        batch_cases=batch_cases, resume=resume, progress=progress)
-    if bar is not None:
-        bar.close()
+    try:
+        with folder_lock(out):  # one run per folder: a second `train --out` refuses
+            res = train_run(data, sim, out, mixer=mixer, mode=mode, seed=seed, config=cfg,
+                            batch_cases=batch_cases, resume=resume, progress=progress)
+    finally:  # an error goes on a line of its own
+        if bar is not None:
+            bar.close()
     typer.echo(f"{res.n_updates} updates, {res.env_steps} env steps; run: {out}")
 
 

@@ -77,9 +77,10 @@ def disk_full(path: str | os.PathLike[str], exc: OSError) -> OSError:
         free = f"{shutil.disk_usage(path.parent).free / 1e6:.0f} MB free there now"
     except OSError:
         free = "its free space unknown"
-    return OSError(exc.errno, f"no space left on the disk while writing {path} ({free}); "
-                              "free some space and rerun the same command (what was finished "
-                              "is kept)")
+    out = OSError(f"no space left on the disk while writing {path} ({free}); free some "
+                  "space and rerun the same command (what was finished is kept)")
+    out.errno = exc.errno  # the message without "[Errno 28]", the errno kept
+    return out
 
 
 def _temporary_name(path: Path) -> Path:
