@@ -207,3 +207,46 @@ def test_a_damaged_reference_model_is_a_value_error_naming_it(toy_run, tmp_path)
     (run / "model.pt").write_bytes((run / "model.pt").read_bytes()[:100])
     with pytest.raises(ValueError, match=r"model\.pt is not a d3rlpy reference model or is damaged"):
         ReferencePolicy.from_run(run)
+
+
+class _RunsCode:
+    """Unpickling this creates the file ``path``: a stand-in for code a tampered file runs."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def __reduce__(self):
+        from pathlib import Path
+
+        return (Path.touch, (Path(self.path),))
+
+
+def test_a_tampered_reference_model_runs_no_code_whatever_the_environment(toy_run, tmp_path,
+                                                                         monkeypatch):
+    """A ``model.pt`` holding a pickle that would run code (issue 25, item 7), loaded with
+    ``TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1`` (which makes d3rlpy's own ``load_model`` run it):
+    the project's loader refuses it with a ValueError naming the file, and the code never
+    runs (its file is not created). A good run still loads, its greedy actions those of a
+    policy loaded before."""
+    import shutil
+
+    import torch
+
+    monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
+    run = tmp_path / "run"
+    shutil.copytree(toy_run[2], run)
+    ran = tmp_path / "code-ran"
+    state = torch.load(run / "model.pt", weights_only=True)
+    torch.save({**state, "extra": _RunsCode(str(ran))}, run / "model.pt")
+    with pytest.raises(ValueError, match=r"model\.pt is not a d3rlpy reference model or is damaged"):
+        ReferencePolicy.from_run(run)
+    assert not ran.exists()
+    torch.save({k: v for k, v in state.items() if k != next(iter(state))}, run / "model.pt")
+    with pytest.raises(ValueError, match="expected the state of"):
+        ReferencePolicy.from_run(run)
+    good = ReferencePolicy.from_run(toy_run[2])
+    s = np.random.default_rng(1).standard_normal((8, good.algo.impl.observation_shape[0] - 6))
+    last = np.full((8, 2), -1)
+    torch.save(state, run / "model.pt")
+    assert np.array_equal(ReferencePolicy.from_run(run).greedy_levels(s, last),
+                          good.greedy_levels(s, last))

@@ -20,8 +20,10 @@ Algorithms (:data:`ALGOS`), all from d3rlpy (Seno & Imai 2022, JMLR 23(315)):
 A run folder (:func:`train_reference`, ``vdmadrl train-reference``) holds ``config.json``
 (``kind: "d3rlpy_reference"``, the resolved :class:`ReferenceConfig`, the dimensions),
 ``d3rlpy.json`` (d3rlpy's own config with the shapes), ``model.pt`` (the network and
-optimiser state dicts, read back with ``torch.load(weights_only=True)``; d3rlpy's pickled
-``.d3`` format is not used), ``metrics.csv`` (one row per ``log_every`` steps: d3rlpy's mean
+optimiser state dicts, read back with the project's :func:`~vdmadrl.io.load_torch`,
+``torch.load(weights_only=True)``, and handed to d3rlpy's modules: d3rlpy's own
+``load_model`` is never called, as it leaves ``weights_only`` to torch's default and the
+environment; d3rlpy's pickled ``.d3`` format is not used), ``metrics.csv`` (one row per ``log_every`` steps: d3rlpy's mean
 losses) and ``inputs.json`` (data and simulator, as for every training run). The
 evaluation loads it as a :class:`ReferencePolicy` (:func:`run_policy` picks the class from
 the folder), labelled mixer ``"d3rlpy_<algo>"``, mode ``"offline"``.
@@ -48,7 +50,7 @@ from typing import Any, Literal
 import numpy as np
 
 from vdmadrl.eval.ope.logged import joint_index
-from vdmadrl.io import atomic_path, damaged, write_json, write_text
+from vdmadrl.io import atomic_path, damaged, load_torch, read_json, write_json, write_text
 
 __all__ = [
     "ALGOS",
@@ -323,8 +325,18 @@ def _load(run_dir: Path) -> Any:
         algo = shaped.create(device="cpu:0")
     except bad as exc:
         raise damaged(run_dir / D3RLPY_FILE, "d3rlpy reference config", exc) from None
+    # the project's own safe loader (torch.load(weights_only=True), whatever torch's default
+    # or TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD say), then the state handed to d3rlpy's modules:
+    # d3rlpy's load_model calls torch.load without weights_only
+    state = load_torch(run_dir / MODEL_FILE, what="d3rlpy reference model")
+    modules = algo.impl.modules.create_checkpointer(algo.impl.device).modules
+    if not isinstance(state, dict) or set(state) != set(modules):
+        keys = sorted(state) if isinstance(state, dict) else type(state).__name__
+        raise damaged(run_dir / MODEL_FILE, "d3rlpy reference model",
+                      f"expected the state of {sorted(modules)}, got {keys}")
     try:
-        algo.load_model(str(run_dir / MODEL_FILE))  # torch.load, weights_only by default
+        for name, module in modules.items():
+            module.load_state_dict(state[name])
     except bad as exc:
         raise damaged(run_dir / MODEL_FILE, "d3rlpy reference model", exc) from None
     return algo
@@ -409,7 +421,7 @@ def is_reference_run(run_dir: str | Path) -> bool:
     path = Path(run_dir) / CONFIG_FILE
     if not path.exists():
         return False
-    cfg = json.loads(path.read_text())
+    cfg = read_json(path, what="run config")
     return isinstance(cfg, dict) and cfg.get("kind") == KIND
 
 
@@ -448,12 +460,13 @@ class ReferencePolicy:
                                         "reference run?")
         if not is_reference_run(run_dir):
             raise ValueError(f"{run_dir / CONFIG_FILE} is not a reference run's (kind {KIND!r})")
-        cfg = json.loads((run_dir / CONFIG_FILE).read_text())
+        cfg = read_json(run_dir / CONFIG_FILE, what="run config",
+                        required=("seed", "mixer", "n_levels"))
         seed = int(cfg["seed"])
         inputs = run_dir / "inputs.json"
         variant = ""
         if inputs.exists():
-            info = json.loads(inputs.read_text())
+            info = read_json(inputs, what="training-run file", required=())
             seed = int(info.get("replicate", seed))
             variant = str(info.get("variant", ""))
         mixer = cfg["mixer"]
