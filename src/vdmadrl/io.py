@@ -45,6 +45,7 @@ __all__ = [
     "damaged",
     "disk_full",
     "folder_lock",
+    "load_npz",
     "load_torch",
     "read_json",
     "save_torch",
@@ -134,20 +135,73 @@ def write_json(path: str | os.PathLike[str], obj: Any, *, indent: int | None = 1
     return write_text(path, json.dumps(obj, indent=indent) + "\n")
 
 
-def read_json(path: str | os.PathLike[str], *, what: str = "file") -> Any:
-    """Parse the JSON file ``path``.
+def read_json(path: str | os.PathLike[str], *, what: str = "file",
+              required: tuple[str, ...] | None = None) -> Any:
+    """Parse the JSON file ``path``; with ``required``, it must be a JSON object with those
+    keys (``()``: an object, any keys).
 
     Raises:
         FileNotFoundError: ``path`` does not exist (the message names it and ``what``).
-        ValueError: the file is not valid JSON (truncated or not a JSON file).
+        ValueError: the file is not valid JSON (truncated, not UTF-8, not a JSON file), or
+            not an object with the ``required`` keys (the message names the first missing).
     """
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{what} {path} does not exist")
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        obj = json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise ValueError(f"{what} {path} is damaged or not JSON (not UTF-8 text)") from None
+    except json.JSONDecodeError as exc:
         raise ValueError(f"{what} {path} is damaged or not JSON ({exc})") from None
+    if required is not None:
+        if not isinstance(obj, dict):
+            raise ValueError(f"{what} {path} is damaged or not a {what} (a JSON "
+                             f"{type(obj).__name__}, not an object)")
+        missing = [k for k in required if k not in obj]
+        if missing:
+            raise ValueError(f"{what} {path} has no field {missing[0]!r} (damaged, or written "
+                             "by other code)")
+    return obj
+
+
+def load_npz(path: str | os.PathLike[str], *, what: str,
+             required: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Every array of the ``.npz`` archive ``path``, read now, never unpickling.
+
+    A truncated, foreign or tampered file raises one ``ValueError`` naming the file (never
+    numpy's advice to load it with ``allow_pickle``, which would run code from the file).
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        ValueError: the file is not a NumPy archive of plain arrays, is damaged, or lacks
+            one of the ``required`` arrays.
+    """
+    import zipfile
+
+    import numpy as np
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{what} {path} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if not hasattr(z, "files"):
+                raise ValueError("a single array, not an .npz archive")
+            arrays = {k: z[k] for k in z.files}
+    except (PermissionError, IsADirectoryError):
+        raise
+    except zipfile.BadZipFile as exc:
+        raise damaged(path, what, f"BadZipFile: cut short or not a zip archive ({exc})") from None
+    except ValueError as exc:  # numpy's message names allow_pickle: not repeated
+        cause = ("not a NumPy archive of plain arrays" if "pickle" in str(exc) else exc)
+        raise damaged(path, what, cause) from None
+    except Exception as exc:  # a damaged member: zlib.error, EOFError, OSError, ...
+        raise damaged(path, what, exc) from None
+    missing = [k for k in required if k not in arrays]
+    if missing:
+        raise damaged(path, what, f"no array {missing[0]!r}")
+    return arrays
 
 
 def save_torch(obj: Any, path: str | os.PathLike[str]) -> Path:

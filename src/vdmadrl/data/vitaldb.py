@@ -141,6 +141,8 @@ def read_case_file(path: str | Path, tracks: Sequence[str], *, caseid: int | Non
     if kind and kind != "truncated":
         raise CaseReadError(f"case {cid}: {path.name}: {problem}")
     cut_early = f"case {cid}: {path.name} is truncated before its first record ({problem})"
+    if path.suffix in (".csv", ".parquet"):
+        _check_table_has_rows(path, cid)
     try:
         vf = vitaldb.VitalFile(str(path), list(tracks), interval=interval_s)
     except Exception as exc:  # the package raises many types on corrupt input
@@ -154,6 +156,25 @@ def read_case_file(path: str | Path, tracks: Sequence[str], *, caseid: int | Non
         records.truncated = _truncation_loss(path, problem, records, tracks,
                                              float(vf.dtstart or 0.0))
     return records
+
+
+def _check_table_has_rows(path: Path, cid: int) -> None:
+    """A ``.csv`` / ``.parquet`` case file must hold records (the vitaldb package divides by
+    their count: a header alone gives ``ZeroDivisionError``)."""
+    try:
+        if path.suffix == ".csv":
+            n = len(pd.read_csv(path, nrows=1))
+        else:
+            import pyarrow.parquet as pq
+
+            n = pq.ParquetFile(path).metadata.num_rows
+    except pd.errors.EmptyDataError:
+        raise CaseReadError(f"case {cid}: {path.name}: empty file (no header, no records)") from None
+    except Exception as exc:
+        raise CaseReadError(f"case {cid}: cannot read {path.name}: {type(exc).__name__}: "
+                            f"{str(exc).strip().splitlines()[0] if str(exc).strip() else ''}") from None
+    if n == 0:
+        raise CaseReadError(f"case {cid}: {path.name} holds a header and no records")
 
 
 def _truncation_loss(path: Path, problem: str, records: CaseRecords, tracks: Sequence[str],
@@ -306,8 +327,21 @@ class LocalSource:
             "write one with the VitalDB /cases columns")
 
     def clinical_table(self) -> pd.DataFrame:
-        return normalize_clinical_table(pd.read_csv(self._clinical_path, low_memory=False),
-                                        source=str(self._clinical_path))
+        """The clinical table, normalized.
+
+        Raises:
+            ValueError: the file is empty or not a CSV table (the message names it).
+        """
+        path = self._clinical_path
+        try:
+            table = pd.read_csv(path, low_memory=False)
+        except pd.errors.EmptyDataError:
+            raise ValueError(f"clinical table {path} is empty (0 bytes or no header); write "
+                             "one with the VitalDB /cases columns") from None
+        except (UnicodeDecodeError, pd.errors.ParserError) as exc:
+            raise ValueError(f"clinical table {path} is not a CSV table or is damaged "
+                             f"({type(exc).__name__})") from None
+        return normalize_clinical_table(table, source=str(path))
 
     def case_files(self) -> dict[int, Path]:
         """caseid -> file, preferring ``.vital`` over ``.parquet`` over ``.csv``."""

@@ -34,7 +34,6 @@ itself, :func:`vdmadrl.eval.rollout.human_frame`.
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -44,6 +43,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 import numpy as np
 import pandas as pd
 
+from vdmadrl.io import read_json
 from vdmadrl.signals import PUMP_MAX_ML_PER_STEP, STEP_S, SYRINGE_CONC
 from vdmadrl.sim.features import STATE_INDEX
 from vdmadrl.sim.levels import load_run_levels
@@ -203,13 +203,21 @@ class GreedyAgentPolicy:
         for p in (model, cfg_path):
             if not p.exists():
                 raise FileNotFoundError(f"{p} does not exist; is {run_dir} a finished training run?")
-        cfg = json.loads(cfg_path.read_text())
-        mixer, mode, seed = cfg["learner"]["mixer"], cfg["mode"], int(cfg["seed"])
+        cfg = read_json(cfg_path, what="run config", required=("learner", "mode", "seed"))
+        try:
+            mixer, mode, seed = cfg["learner"]["mixer"], cfg["mode"], int(cfg["seed"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"run config {cfg_path} is damaged or not a run config "
+                             f"(learner.mixer, mode, seed: {type(exc).__name__}: {exc})") from None
         inputs = run_dir / "inputs.json"
         variant = ""
         if inputs.exists():  # a run of a grid is labelled by its replicate, not its child seed
-            info = json.loads(inputs.read_text())
-            seed = int(info.get("replicate", seed))
+            info = read_json(inputs, what="training-run file", required=())
+            try:
+                seed = int(info.get("replicate", seed))
+            except (TypeError, ValueError):
+                raise ValueError(f"training-run file {inputs}: replicate "
+                                 f"{info.get('replicate')!r} is not a number") from None
             variant = str(info.get("variant", ""))
         label = f"{variant}:{mixer}/{mode}/seed{seed}" if variant else f"{mixer}/{mode}/seed{seed}"
         meta = PolicyMeta(name or label, mixer=mixer, mode=mode, seed=seed)

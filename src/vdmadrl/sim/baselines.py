@@ -41,7 +41,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from vdmadrl.io import atomic_path
+from vdmadrl.io import atomic_path, load_npz
 from vdmadrl.physiology.pd import greco_bis
 from vdmadrl.signals import NEXT_STATE, STATE
 from vdmadrl.sim.base import PatientModel
@@ -457,8 +457,8 @@ class _SequencePatientModel(PatientModel):
         import torch
 
         net = self._network()
-        with np.load(directory / meta["payload"], allow_pickle=False) as z:
-            state = {k: torch.from_numpy(z[k]) for k in z.files}
+        state = {k: torch.from_numpy(v) for k, v in
+                 load_npz(directory / meta["payload"], what="network weights file").items()}
         net.load_state_dict(state, strict=True)
         net.eval()
         self.network_ = net

@@ -53,7 +53,7 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from vdmadrl.io import atomic_path
+from vdmadrl.io import atomic_path, damaged, load_npz
 
 __all__ = ["FlatForest"]
 
@@ -312,17 +312,23 @@ class FlatForest:
     def load(cls, path: str | Path) -> tuple[FlatForest, dict[str, Any]]:
         """Read a file written by :meth:`save`; returns ``(forest, meta)``. Never unpickles."""
         path = Path(path)
-        with np.load(path, allow_pickle=False) as z:
-            missing = {"nodes", "values", "roots", "depths", "meta"} - set(z.files)
-            if missing:
-                raise ValueError(f"{path}: not a {FORMAT} file (missing {sorted(missing)})")
+        z = load_npz(path, what=f"{FORMAT} file",
+                     required=("nodes", "values", "roots", "depths", "meta"))
+        try:
             meta = json.loads(z["meta"].tobytes().decode("utf-8"))
-            if meta.get("format") != FORMAT or meta.get("version") != VERSION:
-                raise ValueError(
-                    f"{path}: format {meta.get('format')!r} version {meta.get('version')!r}, "
-                    f"expected {FORMAT!r} version {VERSION}"
-                )
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise damaged(path, f"{FORMAT} file", f"its meta is not JSON: {exc}") from None
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT or \
+                meta.get("version") != VERSION:
+            meta = meta if isinstance(meta, dict) else {}
+            raise ValueError(
+                f"{path}: format {meta.get('format')!r} version {meta.get('version')!r}, "
+                f"expected {FORMAT!r} version {VERSION}"
+            )
+        try:
             forest = cls(z["nodes"], z["values"], z["roots"], z["depths"], meta["n_features"])
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise damaged(path, f"{FORMAT} file", exc) from None
         if forest.n_outputs != meta["n_outputs"]:
             raise ValueError(f"{path}: values have {forest.n_outputs} outputs, meta says "
                              f"{meta['n_outputs']}")

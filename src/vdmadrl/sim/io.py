@@ -83,7 +83,7 @@ def read_model_meta(directory: str | Path) -> dict[str, Any]:
     path = Path(directory) / META_FILE
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist; is {directory} a saved patient model?")
-    meta = read_json(path, what="patient-model metadata")
+    meta = read_json(path, what="patient-model metadata", required=())
     if meta.get("format") != FORMAT or meta.get("version") != VERSION:
         raise ValueError(
             f"{path}: format {meta.get('format')!r} version {meta.get('version')!r}; "

@@ -123,7 +123,7 @@ def load_simulator(directory: str | Path) -> Simulator:
     path = directory / "simulator.json"
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist; create it with `vdmadrl sim fit`")
-    meta = read_json(path, what="simulator metadata")
+    meta = read_json(path, what="simulator metadata", required=())
     if meta.get("format") != FORMAT or meta.get("version") != VERSION:
         raise ValueError(f"{path}: format {meta.get('format')!r} version {meta.get('version')!r};"
                          f" expected {FORMAT!r} version {VERSION}")

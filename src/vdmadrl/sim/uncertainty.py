@@ -53,7 +53,7 @@ from typing import Any
 
 import numpy as np
 
-from vdmadrl.io import atomic_path
+from vdmadrl.io import atomic_path, load_npz
 from vdmadrl.signals import NEXT_STATE, SIGNALS
 from vdmadrl.sim.base import PatientModel
 from vdmadrl.sim.features import NEXT_STATE_IN_STATE, STATE_INDEX, FeatureSet, Pairs, make_inputs
@@ -140,10 +140,11 @@ class Residuals:
     @classmethod
     def load(cls, path: str | Path) -> Residuals:
         path = Path(path)
-        with np.load(path, allow_pickle=False) as z:
-            if {"residuals", "kind"} - set(z.files):
-                raise ValueError(f"{path}: not a residuals file (needs 'residuals' and 'kind')")
+        z = load_npz(path, what="residuals file", required=("residuals", "kind"))
+        try:
             return cls(z["residuals"], z["kind"].tobytes().decode("utf-8"))
+        except (UnicodeDecodeError, TypeError, ValueError) as exc:
+            raise ValueError(f"{path} is not a residuals file or is damaged ({exc})") from None
 
 
 def _oob_residuals(model: PatientModel, rf: Any, pairs: Pairs) -> Residuals | None:
