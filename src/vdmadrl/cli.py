@@ -107,6 +107,25 @@ def _at_least(low: float, **values: float | None) -> None:
             raise ValueError(f"--{name.replace('_', '-')} must be >= {low:g}, got {value!r}")
 
 
+def _in_range(low: float, high: float, **values: float | None) -> None:
+    """As :func:`_at_least`, and each must be ``<= high`` (a plausible size, budget or seed:
+    refused before any work, not by a ``MemoryError`` or an overflow later); the message
+    names the flag and the range."""
+    _at_least(low, **values)
+    for name, value in values.items():
+        if value is not None and not value <= high:
+            raise ValueError(f"--{name.replace('_', '-')} must be in [{low:,}, {high:,}], "
+                             f"got {value!r}")
+
+
+def _limits():
+    """``(MAX_CASES, MAX_JOBS, MAX_SEED, MAX_BATCH_CASES)`` of :mod:`vdmadrl.config`."""
+    from vdmadrl.config import MAX_BATCH_CASES, MAX_CASES, MAX_JOBS
+    from vdmadrl.seeds import MAX_SEED
+
+    return MAX_CASES, MAX_JOBS, MAX_SEED, MAX_BATCH_CASES
+
+
 Department = Annotated[str, typer.Option(help="general | thoracic")]
 
 
@@ -128,8 +147,10 @@ def data_synth(
     from vdmadrl.physiology.calibration import cohort_report
     from vdmadrl.physiology.synth import PRESETS, synthesize
 
-    _at_least(1, cases=cases, jobs=jobs)
-    _at_least(0, seed=seed)
+    max_cases, max_jobs, max_seed, _ = _limits()
+    _in_range(1, max_cases, cases=cases)
+    _in_range(1, max_jobs, jobs=jobs)
+    _in_range(0, max_seed, seed=seed)
     if preset is not None and preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     check_writable(out, folder=True)
@@ -184,8 +205,12 @@ def data_prepare(
     from vdmadrl.data.preprocess import PreprocessConfig
     from vdmadrl.io import check_writable
 
-    _at_least(1, max_cases=max_cases, min_steps=min_steps, max_steps=max_steps, jobs=jobs)
-    _at_least(0, min_anesthesia_min=min_anesthesia_min, split_seed=split_seed)
+    _, max_jobs, max_seed, _ = _limits()
+    _at_least(1, max_cases=max_cases)
+    _in_range(1, 100_000, min_steps=min_steps, max_steps=max_steps)
+    _in_range(1, max_jobs, jobs=jobs)
+    _at_least(0, min_anesthesia_min=min_anesthesia_min)
+    _in_range(0, max_seed, split_seed=split_seed)
     given = lambda **kw: {k: v for k, v in kw.items() if v is not None}  # noqa: E731
     cfg = PrepareConfig(
         cohort=CohortConfig(department=department, require_art_mbp=require_art_mbp,
@@ -253,11 +278,12 @@ def sim_fit(
     from vdmadrl.config import ReproduceConfig
     from vdmadrl.data.dataset import load_dataset
     from vdmadrl.io import check_writable
+    from vdmadrl.marl.config import MAX_ENSEMBLE, MAX_LEVELS
     from vdmadrl.sim.compare import fit_model
 
-    _at_least(2, levels=levels)
-    _at_least(0, seed=seed)
-    _at_least(1, ensemble=ensemble)
+    _in_range(2, MAX_LEVELS, levels=levels)
+    _in_range(0, _limits()[2], seed=seed)
+    _in_range(1, MAX_ENSEMBLE, ensemble=ensemble)
     levels = ReproduceConfig().n_levels if levels is None else levels
     params = _params(param)
     unknown = sorted(set(params) - {model})
@@ -284,7 +310,7 @@ def sim_compare(
     from vdmadrl.io import check_writable
     from vdmadrl.sim.compare import compare_models
 
-    _at_least(0, seed=seed)
+    _in_range(0, _limits()[2], seed=seed)
     check_writable(out, folder=True)
     names = tuple(m.strip() for m in models.split(",") if m.strip())
     with _progress("compare", unit="model") as progress:
@@ -321,8 +347,10 @@ def train_cmd(
     from vdmadrl.config import override, resolve
     from vdmadrl.io import check_writable, folder_lock
 
-    _at_least(1, batch_cases=batch_cases)
-    _at_least(0, seed=seed, cql_alpha=cql_alpha)
+    _, _, max_seed, max_batch_cases = _limits()
+    _in_range(1, max_batch_cases, batch_cases=batch_cases)
+    _in_range(0, max_seed, seed=seed)
+    _at_least(0, cql_alpha=cql_alpha)
     check_writable(out, folder=True)
     mixer_class(mixer)  # an unknown name fails here, naming the registered ones
     preset_cfg = resolve(preset)
@@ -367,10 +395,11 @@ def train_reference_cmd(
     """Offline reference: one d3rlpy learner over all (propofol, remifentanil) level pairs,
     on the same training transitions as `train --mode offline`; `evaluate --run OUT` reads it."""
     from vdmadrl.io import check_writable
+    from vdmadrl.marl.config import MAX_UPDATES
     from vdmadrl.marl.reference import ReferenceConfig, train_reference
 
-    _at_least(1, n_steps=n_steps, log_every=log_every)
-    _at_least(0, seed=seed)
+    _in_range(1, MAX_UPDATES, n_steps=n_steps, log_every=log_every)
+    _in_range(0, _limits()[2], seed=seed)
     check_writable(out, folder=True)
     cfg = ReferenceConfig(algo=algo, **({} if n_steps is None else {"n_steps": n_steps}),
                           **({} if log_every is None else {"log_every": log_every}))
@@ -459,8 +488,9 @@ def reproduce_cmd(
     from vdmadrl.io import check_writable
     from vdmadrl.pipeline import reproduce
 
-    _at_least(1, jobs=jobs)
-    _at_least(0, seed=seed)
+    _, max_jobs, max_seed, _ = _limits()
+    _in_range(1, max_jobs, jobs=jobs)
+    _in_range(0, max_seed, seed=seed)
     check_writable(out, folder=True)
     depts = None if departments is None else tuple(d.strip() for d in departments.split(",") if d.strip())
     cfg = resolve(preset, seed=seed, jobs=jobs, executor=executor, departments=depts, settings=set_)

@@ -19,12 +19,30 @@ from typing import Any
 
 from vdmadrl.data.prepare import PrepareConfig
 from vdmadrl.data.preprocess import PreprocessConfig
-from vdmadrl.marl.config import LearnerConfig, OfflineConfig, OnlineConfig, TrainConfig
+from vdmadrl.marl.config import (
+    MAX_ENSEMBLE,
+    MAX_LEVELS,
+    LearnerConfig,
+    OfflineConfig,
+    OnlineConfig,
+    TrainConfig,
+    within,
+)
 from vdmadrl.marl.registry import mixer_keys, paper_mixers
+from vdmadrl.seeds import MAX_SEED
 from vdmadrl.sim.registry import MODEL_NAMES
 from vdmadrl.stages import EXECUTORS
 
-__all__ = ["PRESETS", "ReproduceConfig", "override", "resolve"]
+__all__ = ["MAX_BATCH_CASES", "MAX_CASES", "MAX_JOBS", "PRESETS", "ReproduceConfig", "override",
+           "resolve"]
+
+MAX_CASES = 50_000
+"""The most synthetic (or extra evaluation) cases per department: VitalDB holds 6,388 cases in
+all; the paper's preset writes 610 and 483."""
+MAX_BATCH_CASES = 4096
+"""The most cases run in parallel in online training (the presets: 16)."""
+MAX_JOBS = 1024
+"""The most worker processes."""
 
 
 
@@ -105,6 +123,14 @@ class ReproduceConfig:
     def __post_init__(self) -> None:
         if self.eval_cases is not None and self.eval_cases < 1:
             raise ValueError(f"eval_cases must be >= 1 or None, got {self.eval_cases}")
+        if self.eval_cases is not None:
+            within("eval_cases", self.eval_cases, 1, MAX_CASES)
+        if not isinstance(self.model_params, dict) or not all(
+                isinstance(v, dict) for v in self.model_params.values()):
+            raise ValueError("model_params must map a model to its hyperparameters, e.g. "
+                             f"{{\"rf\": {{\"n_estimators\": 50}}}}, got {self.model_params!r}")
+        if not isinstance(self.variants, dict):
+            raise ValueError(f"variants must map a name to its settings, got {self.variants!r}")
         if self.sim_concentrations not in ("nominal", "model"):
             raise ValueError("sim_concentrations must be 'nominal' or 'model', "
                              f"got {self.sim_concentrations!r}")
@@ -129,19 +155,27 @@ class ReproduceConfig:
             missing = sorted(set(self.departments) - set(self.synth_cases))
             if missing:
                 raise ValueError(f"synth_cases gives no count for the departments {missing}")
-        for dept in self.departments:
-            if not self.cases_of(dept) >= 1:
-                raise ValueError(f"synth_cases must be >= 1, got {self.synth_cases!r}")
+        counts = self.synth_cases.values() if isinstance(self.synth_cases, dict) else \
+            [self.synth_cases]
+        for n in counts:
+            within("synth_cases", n, 1, MAX_CASES)
         for name, lo in (("n_levels", 2), ("batch_cases", 1), ("seed", 0), ("sim_ensemble", 1)):
             if getattr(self, name) < lo:
                 raise ValueError(f"{name} must be >= {lo}, got {getattr(self, name)!r}")
+        for name, hi in (("n_levels", MAX_LEVELS), ("batch_cases", MAX_BATCH_CASES),
+                         ("seed", MAX_SEED), ("sim_ensemble", MAX_ENSEMBLE)):
+            within(name, getattr(self, name), 1 if name != "seed" else 0, hi)
         if self.train.env.ensemble > self.sim_ensemble:
             raise ValueError(f"train.env.ensemble={self.train.env.ensemble} needs sim_ensemble "
                              f">= it, got {self.sim_ensemble}")
         if self.jobs is not None and self.jobs < 1:
             raise ValueError(f"jobs must be >= 1 or None, got {self.jobs!r}")
-        if any(s < 0 for s in self.seeds):
-            raise ValueError(f"seeds must be >= 0, got {self.seeds!r}")
+        if self.jobs is not None:
+            within("jobs", self.jobs, 1, MAX_JOBS)
+        if any(not isinstance(s, int) or isinstance(s, bool) or s < 0 for s in self.seeds):
+            raise ValueError(f"seeds must be replicate numbers >= 0, got {self.seeds!r}")
+        for s in self.seeds:
+            within("seeds", s, 0, MAX_SEED)
         self.variant_grid()  # every variant's settings must apply
 
     def variant_departments(self, name: str) -> tuple[str, ...]:
@@ -387,15 +421,42 @@ def _assign(obj: Any, keys: list[str], value: Any, *, where: str) -> Any:
                      "which has no fields")
 
 
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        return "a list"
+    if origin is dict or tp is dict:
+        return "a mapping ({...})"
+    return getattr(tp, "__name__", str(tp))
+
+
 def _coerce(tp: Any, value: Any, where: str) -> Any:
-    """``value`` as type ``tp`` where that is unambiguous (lists -> tuples, ints -> floats)."""
+    """``value`` as type ``tp`` where that is unambiguous (lists -> tuples, ints -> floats);
+    a value of another type is a ValueError naming the setting and the type expected (a
+    bool is not a number, a number not a mapping)."""
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in typing.get_args(tp):
             return None
         args = [a for a in typing.get_args(tp) if a is not type(None)]
-        return _coerce(args[0], value, where) if len(args) == 1 else value
-    if origin is tuple and isinstance(value, list):
+        if len(args) == 1:
+            return _coerce(args[0], value, where)
+        for a in args:  # the first alternative that takes the value
+            try:
+                return _coerce(a, value, where)
+            except ValueError:
+                continue
+        raise ValueError(f"--set {where}: expected "
+                         f"{' or '.join(_type_name(a) for a in args)}, got {value!r}")
+    if (origin is dict or tp is dict) and not isinstance(value, dict):
+        raise ValueError(f"--set {where}: expected a mapping, e.g. "
+                         f"{where.split('.')[-1]}={{\"key\": ...}}, got {value!r}")
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ValueError(f"--set {where}: expected a list, e.g. [1, 2], got {value!r}")
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(args[0], v, where) for v in value)
         return tuple(value)
     if origin is typing.Literal:
         if value not in typing.get_args(tp):

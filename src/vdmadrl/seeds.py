@@ -21,7 +21,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["SeedPlan", "child_seed"]
+__all__ = ["MAX_SEED", "SeedPlan", "child_seed"]
+
+MAX_SEED = 2**32 - 1
+"""The largest seed a user may give (a master seed, a run's, a model's ``random_state``): the
+range every consumer takes (scikit-learn's ``random_state``, numpy's legacy generators,
+``torch.manual_seed``); the child seeds are below 2**31."""
 
 
 def _name_key(name: str) -> int:

@@ -18,9 +18,16 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from vdmadrl.seeds import MAX_SEED
+
 __all__ = [
     "AGENT_INPUTS",
     "ENV_SOURCES",
+    "MAX_BATCH",
+    "MAX_ENSEMBLE",
+    "MAX_LEVELS",
+    "MAX_UPDATES",
+    "MAX_WIDTH",
     "RECURRENT_OPTIONS",
     "InputsConfig",
     "LearnerConfig",
@@ -30,12 +37,40 @@ __all__ = [
     "TrainEnvConfig",
     "config_from_dict",
     "config_to_dict",
+    "within",
 ]
 
 
 def _positive(name: str, value: float) -> None:
     if not value > 0:
         raise ValueError(f"{name} must be > 0, got {value!r}")
+
+
+def within(name: str, value: Any, lo: float, hi: float) -> None:
+    """``value`` (a number, not a bool) must be in ``[lo, hi]``; else a ValueError naming
+    ``name`` and the range (the plausible ranges of sizes and budgets: a size of 1e12 is
+    refused here, before any work, not by a ``MemoryError`` hours later)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{name} must be a number in [{lo:,}, {hi:,}], got {value!r}")
+    if not value >= lo:
+        raise ValueError(f"{name} must be >= {lo:,}, got {value!r}")
+    if not value <= hi:
+        raise ValueError(f"{name} must be in [{lo:,}, {hi:,}], got {value!r}")
+
+
+MAX_WIDTH = 8192
+"""The widest hidden layer a config may ask for (the paper's: 64)."""
+MAX_UPDATES = 100_000_000
+"""The largest budget of gradient steps (offline; online: epochs x cases x updates per case is
+bounded through its factors); the paper's offline budget is 20,000."""
+MAX_BATCH = 65_536
+"""The largest minibatch (transitions or chunks; the paper's: 128)."""
+MAX_BUFFER = 10_000_000
+"""The largest replay buffer in transitions (the default: 200,000)."""
+MAX_LEVELS = 64
+"""The most action levels per drug (64 x 64 joint actions: ``max_joint_actions``'s default)."""
+MAX_ENSEMBLE = 100
+"""The most patient models in an ensemble."""
 
 
 RECURRENT_OPTIONS: frozenset[str] = frozenset({
@@ -157,6 +192,15 @@ class LearnerConfig:
         if not 0 <= self.burn_in < self.sequence_length:
             raise ValueError(f"burn_in must be in [0, sequence_length={self.sequence_length}), "
                              f"got {self.burn_in}")
+        for name in ("agent_hidden", "bcq_hidden"):
+            for h in getattr(self, name):
+                within(f"{name} widths", h, 1, MAX_WIDTH)
+        within("rnn_hidden", self.rnn_hidden, 1, MAX_WIDTH)
+        within("sequence_length", self.sequence_length, 1, 100_000)
+        within("target_update_interval", self.target_update_interval, 1, MAX_UPDATES)
+        within("max_joint_actions", self.max_joint_actions, 1, 1_000_000)
+        for k in self.n_actions_per_agent or ():
+            within("n_actions_per_agent", k, 1, MAX_LEVELS)
         if self.agent == "gru":
             for f in dataclasses.fields(self):
                 default = (f.default_factory() if f.default is dataclasses.MISSING  # type: ignore[misc]
@@ -207,6 +251,11 @@ class OnlineConfig:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if not self.epsilon_decay >= 0:
             raise ValueError(f"epsilon_decay must be >= 0, got {self.epsilon_decay}")
+        within("n_epochs", self.n_epochs, 1, 100_000)
+        within("updates_per_case", self.updates_per_case, 0, 100_000)
+        within("batch_size", self.batch_size, 1, MAX_BATCH)
+        within("buffer_capacity", self.buffer_capacity, 1, MAX_BUFFER)
+        within("learning_starts", self.learning_starts, 0, MAX_BUFFER)
 
 
 @dataclass(frozen=True)
@@ -223,6 +272,8 @@ class OfflineConfig:
             raise ValueError(f"n_updates must be >= 0, got {self.n_updates}")
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        within("n_updates", self.n_updates, 0, MAX_UPDATES)
+        within("batch_size", self.batch_size, 1, MAX_BATCH)
 
 
 AGENT_INPUTS: tuple[str, ...] = ("bis_error", "bis_error_integral", "bis_error_slope", "time")
@@ -256,6 +307,7 @@ class InputsConfig:
             raise ValueError(f"agent inputs repeat: {list(self.features)}")
         if self.stack < 1:
             raise ValueError(f"stack must be >= 1, got {self.stack}")
+        within("stack", self.stack, 1, 1000)
 
 
 @dataclass(frozen=True)
@@ -323,6 +375,9 @@ class TrainEnvConfig:
             raise ValueError(f"action_change_penalty must be >= 0, got {self.action_change_penalty}")
         if self.n_levels is not None and self.n_levels < 2:
             raise ValueError(f"n_levels must be >= 2 or None, got {self.n_levels}")
+        within("ensemble", self.ensemble, 1, MAX_ENSEMBLE)
+        if self.n_levels is not None:
+            within("n_levels", self.n_levels, 2, MAX_LEVELS)
 
 
 
@@ -369,6 +424,11 @@ class TrainConfig:
             raise ValueError(f"value_check_cases must be >= 1, got {self.value_check_cases}")
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
+        within("seed", self.seed, 0, MAX_SEED)
+        for name in ("checkpoint_every", "value_check_every"):
+            within(name, getattr(self, name), 0 if name == "value_check_every" else 1,
+                   MAX_UPDATES)
+        within("value_check_cases", self.value_check_cases, 1, 100_000)
 
 
 def config_to_dict(config: Any) -> dict[str, Any]:

@@ -119,6 +119,13 @@ class ReferenceConfig:
             raise ValueError(f"cql_alpha must be >= 0, got {self.cql_alpha}")
         if any(h < 1 for h in self.hidden) or not self.hidden:
             raise ValueError(f"hidden must be widths >= 1, got {self.hidden}")
+        from vdmadrl.marl.config import MAX_BATCH, MAX_UPDATES, MAX_WIDTH, within
+
+        for h in self.hidden:
+            within("hidden widths", h, 1, MAX_WIDTH)
+        for name, hi in (("n_steps", MAX_UPDATES), ("batch_size", MAX_BATCH),
+                         ("target_update_interval", MAX_UPDATES), ("log_every", MAX_UPDATES)):
+            within(name, getattr(self, name), 1, hi)
         if self.n_steps % self.steps_per_epoch:
             raise ValueError(f"n_steps must be a multiple of log_every={self.log_every}, "
                              f"got {self.n_steps}")
