@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import functools
 import logging
+import sys
+import time
 import traceback
 from contextlib import contextmanager
 from pathlib import Path
@@ -46,25 +48,102 @@ def _main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="log INF
                         format="%(levelname)s %(name)s: %(message)s")
 
 
+LOG_EVERY_PCT = 10
+"""Off a terminal (a log file, a pipe), a progress line every this many percent of a stage."""
+
+
+def _clock(seconds: float) -> str:
+    """``3725`` -> ``"1:02:05"``, ``65`` -> ``"01:05"``."""
+    s = round(max(seconds, 0.0))
+    h, rest = divmod(s, 3600)
+    return f"{h}:{rest // 60:02d}:{rest % 60:02d}" if h else f"{rest // 60:02d}:{rest % 60:02d}"
+
+
+class _Bar:
+    """The progress of one stage on ``stream`` (default: stderr).
+
+    On a terminal, a tqdm bar; elsewhere (output redirected to a file or a pipe, as long runs
+    are), one plain line when the stage starts, one every :data:`LOG_EVERY_PCT` percent and
+    one at the end, never a carriage return. Rates and times to go count only this
+    invocation's work: the work found done when the stage starts (a resumed run; or
+    ``resumed``, what the stages that resumed had done) is the bar's starting point, not
+    work done at this invocation's speed.
+    """
+
+    def __init__(self, desc: str, unit: str, *, stream=None) -> None:
+        self.desc, self.unit = desc, unit
+        self.stream = sys.stderr if stream is None else stream
+        isatty = getattr(self.stream, "isatty", None)
+        self.tty = bool(isatty and isatty())
+        self.bar = None
+        self.t0 = 0.0
+        self.start = None  # the work found done when this invocation started
+        self.step = -1     # the last LOG_EVERY_PCT step printed (off a terminal)
+        self.closed = False
+
+    def update(self, done: float, total: float, resumed: float | None = None,
+               postfix: dict | None = None) -> None:
+        if self.closed:
+            return
+        done = round(float(done), 1)
+        if self.start is None:
+            self.start, self.t0 = done, time.monotonic()
+        if resumed is not None:
+            self.start = min(round(float(resumed), 1), done)
+        if self.tty:
+            self._tty(done, total, postfix)
+        else:
+            self._line(done, total)
+        if total and done >= total:
+            self.close()
+
+    def _tty(self, done: float, total: float, postfix: dict | None) -> None:
+        from tqdm.auto import tqdm
+
+        if self.bar is None:
+            self.bar = tqdm(total=total, initial=self.start, desc=self.desc, unit=self.unit,
+                            dynamic_ncols=True, file=self.stream)
+        self.bar.initial = min(self.start, done)  # tqdm's rate: (n - initial) / elapsed
+        self.bar.n = int(done) if done.is_integer() else done
+        if postfix:
+            self.bar.set_postfix(postfix, refresh=False)
+        self.bar.refresh()
+
+    def _line(self, done: float, total: float) -> None:
+        frac = done / total if total else 1.0
+        step = int(frac * 100 // LOG_EVERY_PCT)
+        if step <= self.step and done < total:
+            return
+        first = self.step < 0
+        self.step = step
+        count = f"{done:g}/{total:g} {self.unit}s"
+        if first:
+            since = f", resumed at {self.start:g}" if self.start else ""
+            text = f"{self.desc}: {frac:.0%} ({count}){since}"
+        else:
+            elapsed = time.monotonic() - self.t0
+            rate = (done - self.start) / elapsed if elapsed > 0 else 0.0
+            eta = f", {_clock((total - done) / rate)} to go" if rate > 0 and done < total else ""
+            speed = f", {rate:.3g} {self.unit}/s" if rate > 0 else ""
+            text = f"{self.desc}: {frac:.0%} ({count}) in {_clock(elapsed)}{speed}{eta}"
+        print(text, file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        if self.bar is not None:
+            self.bar.close()
+
+
 @contextmanager
 def _progress(desc: str, unit: str = "case"):
-    """A tqdm bar exposed as a ``progress(done, total)`` callback."""
-    from tqdm.auto import tqdm
-
-    bar = None
-
-    def update(done: int, total: int) -> None:
-        nonlocal bar
-        if bar is None:
-            bar = tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True)
-        bar.n = done
-        bar.refresh()
-
+    """A :class:`_Bar` exposed as a ``progress(done, total)`` callback."""
+    bar = _Bar(desc, unit)
     try:
-        yield update
+        yield lambda done, total: bar.update(done, total)
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
 
 
 USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError)
@@ -341,8 +420,6 @@ def train_cmd(
     """Train one mixer in one mode: checkpoints, config.json and metrics.csv in OUT."""
     import dataclasses
 
-    from tqdm.auto import tqdm
-
     from vdmadrl.commands import train_run
     from vdmadrl.config import override, resolve
     from vdmadrl.io import check_writable, folder_lock
@@ -358,23 +435,18 @@ def train_cmd(
     batch_cases = preset_cfg.batch_cases if batch_cases is None else batch_cases
     if cql_alpha is not None:
         cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, cql_alpha=cql_alpha))
-    bar = None
+    bar = _Bar(f"{mixer} {mode}", "case" if mode == "online" else "update")
 
     def progress(done: int, total: int, info: dict) -> None:
-        nonlocal bar
-        if bar is None:
-            bar = tqdm(total=total, desc=f"{mixer} {mode}", unit="case" if mode == "online" else "update",
-                       dynamic_ncols=True)
-        bar.n = done
-        bar.set_postfix({k: f"{v:.3g}" for k, v in info.items() if isinstance(v, float)}, refresh=True)
+        bar.update(done, total, postfix={k: f"{v:.3g}" for k, v in info.items()
+                                         if isinstance(v, float)})
 
     try:
         with folder_lock(out):  # one run per folder: a second `train --out` refuses
             res = train_run(data, sim, out, mixer=mixer, mode=mode, seed=seed, config=cfg,
                             batch_cases=batch_cases, resume=resume, progress=progress)
     finally:  # an error goes on a line of its own
-        if bar is not None:
-            bar.close()
+        bar.close()
     typer.echo(f"{res.n_updates} updates, {res.env_steps} env steps; run: {out}")
 
 
@@ -494,27 +566,24 @@ def reproduce_cmd(
     check_writable(out, folder=True)
     depts = None if departments is None else tuple(d.strip() for d in departments.split(",") if d.strip())
     cfg = resolve(preset, seed=seed, jobs=jobs, executor=executor, departments=depts, settings=set_)
-    bars: dict = {}
-    from tqdm.auto import tqdm
+    bars: dict[str, _Bar] = {}
 
-    def progress(stage: str, done: float, total: int, resumed: float = 0.0) -> None:
+    def progress(stage: str, done: float, total: int, resumed: float | None = None) -> None:
         # the parallel stages (patient models, train, evaluate) move by the cost-weighted
         # fraction of their work done, so a bar over hour-long stages shows tenths; the work
-        # resumed stages had done before is the bar's initial value, out of its rate
+        # resumed stages had done before is the bar's starting point, out of its rate
         bar = bars.get(stage)
         if bar is None:
             unit = {"compare": "model", "patient": "stage", "train": "stage",
                     "evaluate": "stage"}.get(stage.split()[0], "case")
-            bar = bars[stage] = tqdm(total=total, desc=stage, unit=unit, dynamic_ncols=True)
-        bar.n = int(done) if float(done).is_integer() else round(done, 1)
-        bar.initial = min(resumed, done)
-        bar.refresh()
-        if done >= total:
-            bar.close()
+            bar = bars[stage] = _Bar(stage, unit)
+        bar.update(done, total, resumed)
 
-    result = reproduce(cfg, out, source=source, force=force, progress=progress)
-    for bar in bars.values():
-        bar.close()
+    try:
+        result = reproduce(cfg, out, source=source, force=force, progress=progress)
+    finally:
+        for bar in bars.values():
+            bar.close()
     for dept, why in result.skipped_departments.items():
         typer.echo(f"{dept}: {why}")
     for stage, sec in result.timings.items():
