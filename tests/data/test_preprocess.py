@@ -149,3 +149,51 @@ def test_preprocess_config_validation():
         PreprocessConfig(step_s=30.0, intermediate_s=20.0)
     with pytest.raises(ValueError):
         PreprocessConfig(min_steps=200, max_steps=100)
+
+
+def _with_track(name: str, fn):
+    """A clean 2-hour fixture case whose track ``name`` has values ``fn(values)``."""
+    rec = make_case_records(FixtureCase(9, duration_s=2 * 3600.0))
+    t, v = rec.tracks[name]
+    rec.tracks[name] = (t, fn(np.asarray(v, dtype=np.float64).copy()))
+    return rec
+
+
+def _bis_with_inf(v):
+    v[100:110] = np.inf
+    v[200:203] = -np.inf
+    return v
+
+
+def test_infinite_bis_values_are_set_to_missing_with_a_note():
+    """Issue 25, item 10: 13 BIS values of +-inf are set to missing like out-of-range values
+    and, as the README promises for those, the case's notes say so (before: dropped without
+    a word). The case is kept."""
+    out = process_case(_with_track("BIS/BIS", _bis_with_inf), parse_demographics(clinical_row(9)),
+                       department="general")
+    assert out.kept, out.reason
+    n = len(make_case_records(FixtureCase(9, duration_s=2 * 3600.0)).tracks["BIS/BIS"][1])
+    assert f"BIS/BIS: 13 of {n} values infinite (+-inf) set to missing" in out.warnings
+
+
+@pytest.mark.parametrize(("track", "fn", "reason"), [
+    ("Solar8000/HR", lambda v: np.full_like(v, np.inf),
+     r"Solar8000/HR: no valid record \(all \d+ values are \+-inf\)"),
+    ("Solar8000/HR", lambda v: np.where(np.arange(len(v)) % 2, np.inf, -np.inf),
+     r"Solar8000/HR: no valid record \(all \d+ values are \+-inf\)"),
+    ("Orchestra/PPF20_VOL", lambda v: -1.0 - np.abs(v),
+     r"Orchestra/PPF20_VOL: no valid record \(all \d+ values negative\)"),
+    ("BIS/BIS", np.zeros_like, r"BIS/BIS: no valid record \(all \d+ values zero\)"),
+    ("Solar8000/HR", lambda v: np.full_like(v, np.nan),
+     r"Solar8000/HR: no valid record \(all \d+ values are missing \(NaN\)\)"),
+])
+def test_a_track_without_valid_records_is_dropped_naming_the_real_cause(track, fn, reason):
+    """All-inf HR, negative syringe volumes, an all-zero BIS and an all-NaN track: each
+    dropped at ``values`` with what is wrong with its values (before, the first two read
+    "no valid record (all zero or missing)")."""
+    import re
+
+    out = process_case(_with_track(track, fn), parse_demographics(clinical_row(9)),
+                       department="general")
+    assert not out.kept and out.stage == "values"
+    assert re.fullmatch(reason, out.reason), out.reason

@@ -452,6 +452,29 @@ def process_case(records: CaseRecords, demographics: dict[str, float], *, depart
     return out
 
 
+def _why_none(v: np.ndarray, n_inf: int) -> str:
+    """Why a track's values ``v`` (its finite ones, or all of them) leave no valid record:
+    ``"all 12 values are +-inf"``, ``"all 40 values negative"``, ``"all 40 values zero"``..."""
+    n = len(v)
+    if n == 0:
+        return "the track has no record"
+    finite = v[np.isfinite(v)]
+    if len(finite) == 0:
+        if n_inf == n:
+            return f"all {n} values are +-inf"
+        return f"all {n} values are missing (NaN)" if not n_inf else \
+            f"all {n} values are +-inf ({n_inf}) or missing (NaN)"
+    neg, zero = int((finite < 0).sum()), int((finite == 0).sum())
+    inf = f"; {n_inf} more +-inf" if n_inf else ""
+    if neg == len(finite):
+        return f"all {len(finite)} values negative{inf}"
+    if zero == len(finite):
+        return f"all {len(finite)} values zero{inf}"
+    if neg + zero == len(finite):
+        return f"all {len(finite)} values zero ({zero}) or negative ({neg}){inf}"
+    return f"no value in the valid range{inf}"
+
+
 def _process(records: CaseRecords, demo: dict[str, float], department: str,
              cfg: PreprocessConfig, out: CaseOutcome) -> pd.DataFrame:
     cid = records.caseid
@@ -464,11 +487,19 @@ def _process(records: CaseRecords, demo: dict[str, float], department: str,
         if trk is None:
             raise _Drop("tracks", f"no {' / '.join(SIGNALS[name].tracks)} track in the file")
         out.tracks[name] = trk
+        raw = np.asarray(records.tracks[trk][1], dtype=np.float64)
+        n_inf = int(np.isinf(raw).sum())  # +-inf: out of every range (NaN: a missing sample)
         t, v, counts = clean_records(*records.tracks[trk])
+        sig = SIGNALS[name]
+        if len(v) == 0:
+            raise _Drop("values", f"{trk}: no valid record ({_why_none(raw, n_inf)})")
+        if n_inf:
+            out.warnings.append(f"{trk}: {n_inf} of {len(raw)} values infinite (+-inf) set to "
+                                "missing")
         if counts["backward"] or counts["duplicate"]:
             out.warnings.append(f"{trk}: {counts['backward']} backward and {counts['duplicate']} "
                                 f"duplicate timestamps repaired")
-        sig = SIGNALS[name]
+        finite = v
         t, v = drop_leading_nonpositive(t, v, zero_is_value=not sig.zero_is_missing)
         ok = mark_invalid(name, v)
         bad = int((~ok).sum()) - (int((v == 0).sum()) if sig.zero_is_missing else 0)
@@ -493,7 +524,7 @@ def _process(records: CaseRecords, demo: dict[str, float], department: str,
         else:
             t, v = t[ok], v[ok]
         if len(t) == 0:
-            raise _Drop("values", f"{trk}: no valid record (all zero or missing)")
+            raise _Drop("values", f"{trk}: no valid record ({_why_none(finite, n_inf)})")
         series[name] = (t, v)
         starts[name] = float(t[0])
         ends[name] = float(t[-1])
