@@ -197,8 +197,9 @@ def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str 
             their cases count as test cases; nothing was trained on them).
         seed: the evaluation's seed: the true patients' monitor noise and, for real data,
             the population patients.
-        ope: run the off-policy evaluation; False writes an ``ope.csv`` without rows (an
-            ablation of hundreds of runs on synthetic data has the true patients instead).
+        ope: run the off-policy evaluation; False writes no ``ope.csv`` (and removes an
+            earlier one: an ablation of hundreds of runs on synthetic data has the true
+            patients instead), and the returned ``"ope"`` is None.
 
     Writes ``out/rollouts.parquet`` (the tidy frame), ``out/case_metrics.csv`` and
     ``out/ope.csv``: off-policy estimates of every run on the logged test cases
@@ -211,7 +212,7 @@ def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str 
 
     from vdmadrl.data.dataset import load_dataset
     from vdmadrl.eval.metrics import case_metrics
-    from vdmadrl.eval.ope import OPE_COLUMNS, ope_estimates
+    from vdmadrl.eval.ope import ope_estimates
     from vdmadrl.eval.policies import ClinicianAdapter, PIDConfig, PIDPolicy
     from vdmadrl.eval.rollout import evaluate_policies
     from vdmadrl.marl.reference import run_policy
@@ -260,7 +261,9 @@ def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str 
     with atomic_path(cm_path) as tmp:
         cm.to_csv(tmp, index=False)
     ope_path = out / "ope.csv"
+    if not ope:  # not run: no table that reads as if it had been, with no rows
+        ope_path.unlink(missing_ok=True)
+        return {"rollouts": frame_path, "case_metrics": cm_path, "ope": None}
     with atomic_path(ope_path) as tmp:
-        (ope_estimates(df, sim, agents, seed=seed) if ope
-         else pd.DataFrame(columns=list(OPE_COLUMNS))).to_csv(tmp, index=False)
+        ope_estimates(df, sim, agents, seed=seed).to_csv(tmp, index=False)
     return {"rollouts": frame_path, "case_metrics": cm_path, "ope": ope_path}

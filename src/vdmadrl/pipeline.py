@@ -36,6 +36,7 @@ log = logging.getLogger(__name__)
 __all__ = [
     "ReproduceResult",
     "compare_stage",
+    "config_record",
     "evaluate_stage",
     "prepare_stage",
     "reproduce",
@@ -279,6 +280,23 @@ def seed_plan(config) -> SeedPlan:
     return plan
 
 
+DERIVED = {("prepare", "split_seed"): "split/<department>, split-eval/<department>",
+           ("train", "seed"): "train/<department>/<mixer>/<mode>/<replicate>"}
+"""Config fields that `reproduce` replaces by child seeds (:func:`seed_plan`), and those
+seeds' names in ``resolved_seeds``."""
+
+
+def config_record(config, seeds: dict[str, Any]) -> dict[str, Any]:
+    """``config`` as `reproduce` ran it, for ``config.json`` and the report: the fields it
+    does not use as they stand, the seeds that it replaced by child seeds (:data:`DERIVED`),
+    say so and where those are (``resolved_seeds``) instead of showing the unused value."""
+    rec = plain(config)
+    for (section, name), where in DERIVED.items():
+        rec[section] = {**rec[section], name: f"not used: each stage's seed, in resolved_seeds "
+                                              f"({where})"}
+    return {**rec, "resolved_seeds": seeds}
+
+
 @dataclass(frozen=True)
 class _Department:
     """The paths of one department's artifacts."""
@@ -497,7 +515,8 @@ def _evaluate_stages(config, plan: SeedPlan, d: _Department,
              "run_dirs": [o for s in runs for o in run_dirs(s)],
              "true_patients": list(d.true_patients), "extra_test": list(d.extra_test),
              "seed": plan.seed(f"evaluate/{d.name}"), **({} if config.ope else {"ope": False})},
-            [out / "rollouts.parquet", out / "case_metrics.csv", out / "ope.csv"],
+            [out / "rollouts.parquet", out / "case_metrics.csv",
+             *([out / "ope.csv"] if config.ope else [])],
             after=[f"simulator-{d.name}", *(s.name for s in runs),
                    *([f"prepare-eval-{d.name}"] if d.extra_test else [])],
             label=f"evaluate {d.name}" + (f" {variant}" if variant else "")))
@@ -535,7 +554,7 @@ def _reproduce(config, out: Path, *, source: str | Path | None, force: bool,
 
     torch.set_num_threads(1)  # parallelism comes from worker processes, one per core
     plan = seed_plan(config)
-    write_json(out / "config.json", {**plain(config), "resolved_seeds": plan.to_dict()})
+    write_json(out / "config.json", config_record(config, plan.to_dict()))
     runner = StageRunner(out, force=force, executor=config.executor,
                          n_workers=config.jobs or os.cpu_count() or 1, progress=progress)
     done = {dept: _department_stages(runner, config, plan, out, dept, source)
@@ -557,7 +576,7 @@ def _reproduce(config, out: Path, *, source: str | Path | None, force: bool,
     evals = {f"{d}/{s.kwargs['out'].name}" if config.variants else d:
              {"rollouts": s.kwargs["out"] / "rollouts.parquet",
               "case_metrics": s.kwargs["out"] / "case_metrics.csv",
-              "ope": s.kwargs["out"] / "ope.csv"}
+              "ope": s.kwargs["out"] / "ope.csv" if config.ope else None}
              for d, stages in evaluations.items() for s in stages}
     if config.variants:
         md, html = _write_ablation_report(out, config, runner, evals, train,
@@ -591,7 +610,7 @@ def _write_report(out: Path, config, runner: StageRunner, depts: dict[str, dict[
                             skipped=skipped_departments or {})
     rep = evaluation_report(frame, cm, title=f"vdmadrl reproduce: preset {config.preset}",
                             intro=intro, extra_tables=tables, extra_figures=figures,
-                            config={**plain(config), "resolved_seeds": seeds or {}},
+                            config=config_record(config, seeds or {}),
                             timings=dict(runner.timings), ope=load_ope(evals.values()))
     paths = write_report(rep, out)
     return paths["md"], paths["html"]
@@ -636,7 +655,7 @@ def _write_ablation_report(out: Path, config, runner: StageRunner,
     intro = reproduce_intro(config, departments=list(train), synthetic=synthetic, skipped={})
     rep = ablation_report(cm, title=f"vdmadrl reproduce: preset {config.preset} (ablation)",
                           intro=intro, budgets=budgets,
-                          config={**plain(config), "resolved_seeds": seeds},
+                          config=config_record(config, seeds),
                           timings=dict(runner.timings))
     paths = write_report(rep, out)
     return paths["md"], paths["html"]

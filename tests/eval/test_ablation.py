@@ -109,3 +109,24 @@ def test_variant_effects_are_paired_by_mixer_mode_seed_and_case():
     assert (pooled["n_cases"], pooled["n_seeds"]) == (N, 2)
     rep = ablation_report(pd.concat([f, paper], ignore_index=True), title="t", versions={})
     assert [t.name for t in rep.tables] == ["targets", "effects_general", "ablation_general"]
+
+
+def test_the_ablation_csv_holds_the_budget_and_value_check_columns(tmp_path):
+    """Issue 25, item 11: the table's CSV carries the numbers behind its Budget and
+    Q_tot(s0) / MC return columns (before: only in report.md): 3,000 updates and 12,000 env
+    steps, a value check of 4.5 against 5.0, and NaN for the references (no budget)."""
+    from vdmadrl.eval.ablation import BUDGET_COLUMNS
+    from vdmadrl.eval.report import write_report
+
+    budgets = {("general", "opt:vdn/online"): {"n_updates": 3000.0, "env_steps": 12000.0,
+                                               "q_tot_start": 4.5, "mc_return_start": 5.0}}
+    rep = ablation_report(_frame(), title="t", versions={}, budgets=budgets)
+    write_report(rep, tmp_path)
+    csv = pd.read_csv(tmp_path / "tables" / "ablation_general.csv")
+    assert set(BUDGET_COLUMNS) <= set(csv.columns)
+    row = csv.set_index("method").loc["opt:vdn/online"]
+    assert (row["n_updates"], row["env_steps"], row["q_tot_start"], row["mc_return_start"]) == \
+        (3000.0, 12000.0, 4.5, 5.0)
+    assert csv.set_index("method").loc["pid", list(BUDGET_COLUMNS)].isna().all()
+    md = (tmp_path / "report.md").read_text()
+    assert "3,000 / 12,000" in md and "4.5 / 5.0" in md

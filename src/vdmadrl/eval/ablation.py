@@ -149,6 +149,12 @@ def _f(x: float, spec: str) -> str:
     return "" if not np.isfinite(x) else format(x, spec)
 
 
+BUDGET_COLUMNS: tuple[str, ...] = ("n_updates", "env_steps", "q_tot_start", "mc_return_start")
+"""The per-method numbers behind the Budget and Q_tot(s0) / MC return columns, in the CSV:
+mean gradient steps and training env steps per run, and the runs' last value check (NaN
+where a run has none)."""
+
+
 def ablation_tables(summary: pd.DataFrame,
                     budgets: Mapping[tuple[str, str], Mapping[str, float]] | None = None
                     ) -> list[Table]:
@@ -179,9 +185,13 @@ def ablation_tables(summary: pd.DataFrame,
                 _budget(budgets.get((dep, m))) for m in s["method"]],
             "Q_tot(s0) / MC return": [_value(budgets.get((dep, m))) for m in s["method"]],
         })
+        numeric = s.reset_index(drop=True)
+        for col in BUDGET_COLUMNS:  # the CSV holds the budget and value-check columns too
+            numeric[col] = [float(budgets.get((dep, m), {}).get(col, np.nan))
+                            for m in numeric["method"]]
         tables.append(Table(
             f"ablation_{dep}", f"Ablation, {dep}: on the {_env_name(env)}",
-            data.set_index("Variant"), numeric=s.reset_index(drop=True),
+            data.set_index("Variant"), numeric=numeric,
             caption=(f"Each row pools the seeds of one variant x mixer x mode; n = cases x "
                      f"seeds. CR per step is the paper's reward per 30-s step on the "
                      f"{_env_name(env)}; the paired differences are CR per step minus the "

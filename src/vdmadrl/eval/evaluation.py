@@ -131,11 +131,11 @@ def load_ope(paths: Iterable[Mapping[str, str | Path]]) -> pd.DataFrame | None:
     when none has them.
 
     ``paths``: as for :func:`load_evaluations`; an evaluation's ``ope.csv`` is ``p["ope"]``
-    or, without that key, next to its ``case_metrics``. A folder without it (written before
-    OPE) is skipped.
+    (None: OPE was not run there, nothing is read) or, without that key, next to its
+    ``case_metrics``. A folder without it (written before OPE) is skipped.
     """
     found = [Path(p["ope"]) if "ope" in p else Path(p["case_metrics"]).with_name("ope.csv")
-             for p in paths]
+             for p in paths if p.get("ope", "") is not None]
     frames = [pd.read_csv(f, keep_default_na=False, na_values=[""]) for f in found if f.exists()]
     if not frames:
         return None
@@ -378,6 +378,34 @@ def second_env_note(synthetic: bool) -> str:
             "for the recorded patients.")
 
 
+def _grid_words(config: Any) -> str:
+    """What was trained, as it was: ``"7 mixers x 2 modes x 5 seed(s)"``, ``"7 mixers x 1 mode
+    (offline) x 5 seed(s)"``; for an ablation the
+    variants by the modes they ran in (a variant set trained online only says so), e.g.
+    ``"3 variants (2 online only, 1 offline only) of 3 mixers x 3 seed(s), plus 1 d3rlpy
+    reference (offline, x 3 seed(s))"``."""
+    seeds = f"{len(config.seeds)} seed(s)"
+    mixers = f"{len(config.mixers)} mixer{'s' if len(config.mixers) != 1 else ''}"
+    if not config.variants:  # both modes: "x 2 modes"; one: named
+        modes = "2 modes" if len(config.modes) == 2 else f"1 mode ({config.modes[0]})"
+        return f"{mixers} x {modes} x {seeds}"
+    by_modes: dict[tuple[str, ...], int] = {}
+    references = 0
+    for _name, _train, modes, reference in config.variant_grid():
+        if reference:
+            references += bool(modes)
+        elif modes:
+            by_modes[modes] = by_modes.get(modes, 0) + 1
+    n = sum(by_modes.values())
+    kinds = [f"{k} {'in both modes' if len(m) == 2 else m[0] + ' only'}"
+             for m, k in sorted(by_modes.items(), key=lambda mk: (-len(mk[0]), mk[0]))]
+    text = f"{n} variant{'s' if n != 1 else ''} ({', '.join(kinds)}) of {mixers} x {seeds}"
+    if references:
+        text += (f", plus {references} d3rlpy reference{'s' if references != 1 else ''} "
+                 f"(offline, x {seeds})")
+    return text
+
+
 def reproduce_intro(config: Any, *, departments: Sequence[str], synthetic: bool,
                     skipped: Mapping[str, str]) -> str:
     """The first paragraph of the `reproduce` report: what was run, on which patients, and
@@ -387,8 +415,7 @@ def reproduce_intro(config: Any, *, departments: Sequence[str], synthetic: bool,
             f"{counts[0]} synthetic cases each" if len(counts) == 1 else
             "synthetic cases " + ", ".join(f"{config.cases_of(d)} ({d})" for d in departments))
     text = (f"Preset `{config.preset}`: {len(departments)} department(s) ({', '.join(departments)}), "
-            f"{data}, patient model `{config.sim_model}`, {len(config.mixers)} mixers x "
-            f"{len(config.modes)} modes x {len(config.seeds)} seed(s). "
+            f"{data}, patient model `{config.sim_model}`, {_grid_words(config)}. "
             + second_env_note(synthetic))
     for dept, why in skipped.items():
         text += f"\n\nDepartment {dept}: {why}."
