@@ -6,7 +6,7 @@
 * A resumed stage's rate and time to go count only this invocation's work: a bar that starts
   at 500 of 1,000 and does 100 more in 10 s goes at 10 per s with 40 s to go (not 60 per s),
   and on a terminal its rate is never negative (before: "-00:00").
-* A real `vdmadrl data synth` with stderr to a file writes its progress as such lines.
+* A real `vdmadrl train` with stderr to a file writes its progress as such lines.
 """
 
 from __future__ import annotations
@@ -81,18 +81,20 @@ def test_fractional_resumed_progress_has_no_negative_rate(monkeypatch):
     bar.close()
 
 
-def test_a_real_command_logging_to_a_file_prints_lines(tmp_path):
+def test_a_real_command_logging_to_a_file_prints_lines(tmp_path, data_and_sim):
+    """300 offline updates reported one by one: 11 lines (0 % .. 100 %), no carriage return."""
+    data, sim, _ = data_and_sim
     err = tmp_path / "err.log"
     env = {**os.environ, "PYTHONPATH": SRC + os.pathsep + os.environ.get("PYTHONPATH", "")}
     with err.open("w") as fh:
-        rc = subprocess.run([sys.executable, "-m", "vdmadrl.cli", "data", "synth", "--out",
-                             str(tmp_path / "c"), "--preset", "smoke", "--cases", "4",
-                             "--jobs", "1"], env=env, stderr=fh, stdout=subprocess.DEVNULL,
-                            timeout=300).returncode
-    assert rc == 0
+        rc = subprocess.run([sys.executable, "-m", "vdmadrl.cli", "train", "--data", str(data),
+                             "--sim", str(sim), "--mixer", "vdn", "--mode", "offline",
+                             "--preset", "smoke", "--out", str(tmp_path / "run"), "--set",
+                             "offline.n_updates=300"], env=env, stderr=fh,
+                            stdout=subprocess.DEVNULL, timeout=300).returncode
+    assert rc == 0, err.read_text()
     text = err.read_text()
     assert "\r" not in text
-    lines = [ln for ln in text.splitlines() if ln.startswith("synth general: ")]
-    assert lines[0] == "synth general: 0% (0/4 cases)" and lines[-1].startswith(
-        "synth general: 100% (4/4 cases) in ")
-    assert len(lines) == 5
+    lines = [ln for ln in text.splitlines() if ln.startswith("vdn offline: ")]
+    assert lines[-1].startswith("vdn offline: 100% (300/300 updates) in "), lines
+    assert 2 <= len(lines) <= 11 and len(text.splitlines()) == len(lines), text

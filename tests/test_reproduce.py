@@ -115,6 +115,8 @@ def test_nested_settings_override_the_preset():
         resolve("smoke", settings=["train=3"])
 
 
+@pytest.mark.slow  # 1-3 min: a rerun of the report and of one evaluation (the stage keys and
+# digests themselves are tested in seconds by tests/test_stage_stamps.py)
 def test_a_moved_run_folder_is_current_and_an_edited_output_reruns(smoke, tmp_path):
     """The smoke run copied to another parent folder is current there (its stage keys hold
     no absolute path): every stage is skipped but the evaluation whose ``case_metrics.csv``

@@ -297,8 +297,9 @@ class StageRunner:
         if saved["key"] == key:
             recorded = saved.get("outputs")
             if recorded != outputs:
-                changed = sorted(o for o in outputs if not isinstance(recorded, dict)
-                                 or recorded.get(o) != outputs[o])
+                where = {str(relative_to_root(Path(p), self.root)): p for p in stage.outputs}
+                changed = [str(where[o]) for o in outputs if not isinstance(recorded, dict)
+                           or recorded.get(o) != outputs[o]]
                 log.warning("stage %s: its outputs changed since it ran (%s); the stage reruns",
                             stage.name, ", ".join(changed) or "stamp without digests")
                 return False

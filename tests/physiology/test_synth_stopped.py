@@ -50,6 +50,8 @@ def test_a_cohort_killed_mid_write_is_redone_by_the_same_command(tmp_path):
     import gzip
 
     out = tmp_path / "killed"
+    clean = tmp_path / "clean"
+    fresh = _run(clean)  # the run that is never stopped, beside the one that is
     proc = _run(out)
     t0 = time.monotonic()
     while not any(out.glob("*.vital")):
@@ -70,8 +72,6 @@ def test_a_cohort_killed_mid_write_is_redone_by_the_same_command(tmp_path):
     again = _run(out)
     _, err = again.communicate(timeout=300)
     assert again.returncode == 0, err
-    clean = tmp_path / "clean"
-    fresh = _run(clean)
     fresh.communicate(timeout=300)
     assert fresh.returncode == 0
     assert _files(out) == _files(clean) and len(list(out.glob("*.vital"))) == 8
