@@ -121,3 +121,23 @@ def test_a_header_only_csv_case_is_dropped_with_the_real_reason(tmp_path):
     (tmp_path / "8.csv").write_text("")
     with pytest.raises(CaseReadError, match=r"case 8: 8\.csv: empty file"):
         read_case_file(tmp_path / "8.csv", ["BIS/BIS"])
+
+
+def test_a_damaged_vitaldb_cache_entry_is_named_and_never_unpickled(tmp_path):
+    """A cached VitalDB case (``CACHE/cases/N.npz``) replaced by bytes numpy takes for a
+    pickle, or cut in half: a ValueError naming the file, without ``allow_pickle`` advice
+    (the online source then downloads the case again)."""
+    import numpy as np
+
+    from vdmadrl.data.vitaldb import CaseRecords
+
+    path = tmp_path / "5.npz"
+    CaseRecords(5, {"BIS/BIS": (np.arange(3.0), np.ones(3))}, {"BIS/BIS": ""}, 3.0).to_npz(path)
+    assert CaseRecords.from_npz(path).caseid == 5
+    whole = path.read_bytes()
+    for bad in (b"\x80\x04" + b"x" * 50, whole[: len(whole) // 2]):
+        path.write_bytes(bad)
+        with pytest.raises(ValueError, match=rf"^{path} is not a cached VitalDB case or is "
+                                             r"damaged") as info:
+            CaseRecords.from_npz(path)
+        assert "allow_pickle" not in str(info.value)

@@ -39,7 +39,7 @@ from vdmadrl.data.vitalfile import (
     packed_vital_track_names,
     read_vital_header,
 )
-from vdmadrl.io import atomic_path, write_text
+from vdmadrl.io import atomic_path, damaged, load_npz, write_text
 
 __all__ = [
     "CLINICAL_COLUMNS",
@@ -109,12 +109,17 @@ class CaseRecords:
 
     @classmethod
     def from_npz(cls, path: Path) -> CaseRecords:
-        with np.load(path, allow_pickle=False) as z:
+        """Read a cached case (:meth:`to_npz`); a damaged file is a ValueError naming it."""
+        z = load_npz(path, what="cached VitalDB case",
+                     required=("names", "units", "caseid", "duration_s"))
+        try:
             names = [str(n) for n in z["names"]]
             units = [str(u) for u in z["units"]]
             tracks = {n: (z[f"t{i}"], z[f"v{i}"]) for i, n in enumerate(names)}
             return cls(int(z["caseid"]), tracks, dict(zip(names, units, strict=True)),
                        float(z["duration_s"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise damaged(path, "cached VitalDB case", exc) from None
 
 
 def read_case_file(path: str | Path, tracks: Sequence[str], *, caseid: int | None = None,
@@ -503,9 +508,13 @@ class VitalDBSource:
         asked_path = path.with_suffix(".tracks")
         asked = set(asked_path.read_text().split("\n")) - {""} if asked_path.exists() else set()
         if path.exists() and set(tracks) <= asked:
-            rec = CaseRecords.from_npz(path)
-            rec.tracks = {k: v for k, v in rec.tracks.items() if k in tracks}
-            return rec
+            try:
+                rec = CaseRecords.from_npz(path)
+            except ValueError as exc:  # a damaged cache entry is downloaded again
+                log.warning("%s; downloading case %d again", exc, caseid)
+            else:
+                rec.tracks = {k: v for k, v in rec.tracks.items() if k in tracks}
+                return rec
         want = sorted(asked | set(tracks))
         log.info("case %d: downloading %d tracks", caseid, len(want))
         try:
