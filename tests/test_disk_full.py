@@ -53,3 +53,24 @@ def test_a_full_disk_while_a_checkpoint_is_saved_is_one_clear_line(data_and_sim,
     res = CliRunner().invoke(app, [*args, "--resume"])
     assert res.exit_code == 0, res.output
     assert (run / "model.pt").exists()
+
+
+def test_a_full_disk_on_a_write_that_names_no_file_is_placed_under_the_output(tmp_path):
+    """A plain ``OSError(ENOSPC)`` from an appended log (no file name in it) reaching the
+    command is reported as a full disk under the command's output folder, with its free
+    space; an error that already names its file, or another error, passes unchanged."""
+    import errno
+
+    from vdmadrl.cli import _disk_full_under
+
+    with pytest.raises(OSError, match=rf"^no space left on the disk while writing under "
+                                      rf"{tmp_path} \(\d+ MB free there now\); free some") as e:
+        with _disk_full_under(tmp_path):
+            raise OSError(errno.ENOSPC, "No space left on device")
+    assert e.value.errno == errno.ENOSPC
+    with pytest.raises(OSError, match=r"while writing /x/metrics\.csv \("):
+        with _disk_full_under(tmp_path):
+            raise OSError(errno.ENOSPC, "No space left on device", "/x/metrics.csv")
+    with pytest.raises(PermissionError, match="denied"):
+        with _disk_full_under(tmp_path):
+            raise PermissionError(errno.EACCES, "denied")

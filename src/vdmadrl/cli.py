@@ -186,6 +186,23 @@ def _at_least(low: float, **values: float | None) -> None:
             raise ValueError(f"--{name.replace('_', '-')} must be >= {low:g}, got {value!r}")
 
 
+@contextmanager
+def _disk_full_under(folder: Path):
+    """A full disk met by a write that names no file (a log appended to, a library's own
+    write) is reported as under ``folder``, the command's output, with its free space; the
+    atomic writers' errors already name their file (:func:`vdmadrl.io.disk_full`)."""
+    from vdmadrl.io import DISK_FULL, disk_full
+
+    try:
+        yield
+    except OSError as exc:
+        if exc.errno not in DISK_FULL or "no space left on the disk" in str(exc):
+            raise
+        if exc.filename:
+            raise disk_full(exc.filename, exc) from None
+        raise disk_full(folder, exc, folder=True) from None
+
+
 def _in_range(low: float, high: float, **values: float | None) -> None:
     """As :func:`_at_least`, and each must be ``<= high`` (a plausible size, budget or seed:
     refused before any work, not by a ``MemoryError`` or an overflow later); the message
@@ -442,7 +459,7 @@ def train_cmd(
                                          if isinstance(v, float)})
 
     try:
-        with folder_lock(out):  # one run per folder: a second `train --out` refuses
+        with folder_lock(out), _disk_full_under(out):  # one run per folder
             res = train_run(data, sim, out, mixer=mixer, mode=mode, seed=seed, config=cfg,
                             batch_cases=batch_cases, resume=resume, progress=progress)
     finally:  # an error goes on a line of its own
@@ -580,7 +597,8 @@ def reproduce_cmd(
         bar.update(done, total, resumed)
 
     try:
-        result = reproduce(cfg, out, source=source, force=force, progress=progress)
+        with _disk_full_under(out):
+            result = reproduce(cfg, out, source=source, force=force, progress=progress)
     finally:
         for bar in bars.values():
             bar.close()

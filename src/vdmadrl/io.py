@@ -67,18 +67,22 @@ DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
 """The ``errno`` values of a write that found no space (a full disk, a user's quota)."""
 
 
-def disk_full(path: str | os.PathLike[str], exc: OSError) -> OSError:
-    """The error for ``exc``, a write of ``path`` that found no space: it names the file, its
-    folder's free space and what to do (the finished stages are kept). Other errors are
-    returned as they are."""
+def disk_full(path: str | os.PathLike[str], exc: OSError, *, folder: bool = False) -> OSError:
+    """The error for ``exc``, a write of ``path`` (with ``folder``: of a file somewhere under
+    the folder ``path``) that found no space: it names the file, its folder's free space and
+    what to do (the finished stages are kept). Other errors are returned as they are."""
     if exc.errno not in DISK_FULL:
         return exc
     path = Path(path)
+    where = path if folder else path.parent
+    while not where.exists() and where != where.parent:
+        where = where.parent
     try:
-        free = f"{shutil.disk_usage(path.parent).free / 1e6:.0f} MB free there now"
+        free = f"{shutil.disk_usage(where).free / 1e6:.0f} MB free there now"
     except OSError:
         free = "its free space unknown"
-    out = OSError(f"no space left on the disk while writing {path} ({free}); free some "
+    what = f"under {path}" if folder else str(path)
+    out = OSError(f"no space left on the disk while writing {what} ({free}); free some "
                   "space and rerun the same command (what was finished is kept)")
     out.errno = exc.errno  # the message without "[Errno 28]", the errno kept
     return out
