@@ -315,6 +315,12 @@ def _try_lock(fd: int) -> bool:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         return False
+    except OSError as exc:  # a file system without locks: run, but say so
+        import logging
+
+        logging.getLogger(__name__).warning(
+            "cannot lock the run folder (%s): a second command on it would not be refused",
+            exc.strerror or exc)
     return True
 
 
