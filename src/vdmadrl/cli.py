@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import functools
 import logging
+import sys
+import time
 import traceback
 from contextlib import contextmanager
 from pathlib import Path
@@ -46,25 +48,102 @@ def _main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="log INF
                         format="%(levelname)s %(name)s: %(message)s")
 
 
+LOG_EVERY_PCT = 10
+"""Off a terminal (a log file, a pipe), a progress line every this many percent of a stage."""
+
+
+def _clock(seconds: float) -> str:
+    """``3725`` -> ``"1:02:05"``, ``65`` -> ``"01:05"``."""
+    s = round(max(seconds, 0.0))
+    h, rest = divmod(s, 3600)
+    return f"{h}:{rest // 60:02d}:{rest % 60:02d}" if h else f"{rest // 60:02d}:{rest % 60:02d}"
+
+
+class _Bar:
+    """The progress of one stage on ``stream`` (default: stderr).
+
+    On a terminal, a tqdm bar; elsewhere (output redirected to a file or a pipe, as long runs
+    are), one plain line when the stage starts, one every :data:`LOG_EVERY_PCT` percent and
+    one at the end, never a carriage return. Rates and times to go count only this
+    invocation's work: the work found done when the stage starts (a resumed run; or
+    ``resumed``, what the stages that resumed had done) is the bar's starting point, not
+    work done at this invocation's speed.
+    """
+
+    def __init__(self, desc: str, unit: str, *, stream=None) -> None:
+        self.desc, self.unit = desc, unit
+        self.stream = sys.stderr if stream is None else stream
+        isatty = getattr(self.stream, "isatty", None)
+        self.tty = bool(isatty and isatty())
+        self.bar = None
+        self.t0 = 0.0
+        self.start = None  # the work found done when this invocation started
+        self.step = -1     # the last LOG_EVERY_PCT step printed (off a terminal)
+        self.closed = False
+
+    def update(self, done: float, total: float, resumed: float | None = None,
+               postfix: dict | None = None) -> None:
+        if self.closed:
+            return
+        done = round(float(done), 1)
+        if self.start is None:
+            self.start, self.t0 = done, time.monotonic()
+        if resumed is not None:
+            self.start = min(round(float(resumed), 1), done)
+        if self.tty:
+            self._tty(done, total, postfix)
+        else:
+            self._line(done, total)
+        if total and done >= total:
+            self.close()
+
+    def _tty(self, done: float, total: float, postfix: dict | None) -> None:
+        from tqdm.auto import tqdm
+
+        if self.bar is None:
+            self.bar = tqdm(total=total, initial=self.start, desc=self.desc, unit=self.unit,
+                            dynamic_ncols=True, file=self.stream)
+        self.bar.initial = min(self.start, done)  # tqdm's rate: (n - initial) / elapsed
+        self.bar.n = int(done) if done.is_integer() else done
+        if postfix:
+            self.bar.set_postfix(postfix, refresh=False)
+        self.bar.refresh()
+
+    def _line(self, done: float, total: float) -> None:
+        frac = done / total if total else 1.0
+        step = int(frac * 100 // LOG_EVERY_PCT)
+        if step <= self.step and done < total:
+            return
+        first = self.step < 0
+        self.step = step
+        count = f"{done:g}/{total:g} {self.unit}s"
+        if first:
+            since = f", resumed at {self.start:g}" if self.start else ""
+            text = f"{self.desc}: {frac:.0%} ({count}){since}"
+        else:
+            elapsed = time.monotonic() - self.t0
+            rate = (done - self.start) / elapsed if elapsed > 0 else 0.0
+            eta = f", {_clock((total - done) / rate)} to go" if rate > 0 and done < total else ""
+            speed = f", {rate:.3g} {self.unit}/s" if rate > 0 else ""
+            text = f"{self.desc}: {frac:.0%} ({count}) in {_clock(elapsed)}{speed}{eta}"
+        print(text, file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        if self.bar is not None:
+            self.bar.close()
+
+
 @contextmanager
 def _progress(desc: str, unit: str = "case"):
-    """A tqdm bar exposed as a ``progress(done, total)`` callback."""
-    from tqdm.auto import tqdm
-
-    bar = None
-
-    def update(done: int, total: int) -> None:
-        nonlocal bar
-        if bar is None:
-            bar = tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True)
-        bar.n = done
-        bar.refresh()
-
+    """A :class:`_Bar` exposed as a ``progress(done, total)`` callback."""
+    bar = _Bar(desc, unit)
     try:
-        yield update
+        yield lambda done, total: bar.update(done, total)
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
 
 
 USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError)
@@ -107,6 +186,42 @@ def _at_least(low: float, **values: float | None) -> None:
             raise ValueError(f"--{name.replace('_', '-')} must be >= {low:g}, got {value!r}")
 
 
+@contextmanager
+def _disk_full_under(folder: Path):
+    """A full disk met by a write that names no file (a log appended to, a library's own
+    write) is reported as under ``folder``, the command's output, with its free space; the
+    atomic writers' errors already name their file (:func:`vdmadrl.io.disk_full`)."""
+    from vdmadrl.io import DISK_FULL, disk_full
+
+    try:
+        yield
+    except OSError as exc:
+        if exc.errno not in DISK_FULL or "no space left on the disk" in str(exc):
+            raise
+        if exc.filename:
+            raise disk_full(exc.filename, exc) from None
+        raise disk_full(folder, exc, folder=True) from None
+
+
+def _in_range(low: float, high: float, **values: float | None) -> None:
+    """As :func:`_at_least`, and each must be ``<= high`` (a plausible size, budget or seed:
+    refused before any work, not by a ``MemoryError`` or an overflow later); the message
+    names the flag and the range."""
+    _at_least(low, **values)
+    for name, value in values.items():
+        if value is not None and not value <= high:
+            raise ValueError(f"--{name.replace('_', '-')} must be in [{low:,}, {high:,}], "
+                             f"got {value!r}")
+
+
+def _limits():
+    """``(MAX_CASES, MAX_JOBS, MAX_SEED, MAX_BATCH_CASES)`` of :mod:`vdmadrl.config`."""
+    from vdmadrl.config import MAX_BATCH_CASES, MAX_CASES, MAX_JOBS
+    from vdmadrl.seeds import MAX_SEED
+
+    return MAX_CASES, MAX_JOBS, MAX_SEED, MAX_BATCH_CASES
+
+
 Department = Annotated[str, typer.Option(help="general | thoracic")]
 
 
@@ -128,8 +243,10 @@ def data_synth(
     from vdmadrl.physiology.calibration import cohort_report
     from vdmadrl.physiology.synth import PRESETS, synthesize
 
-    _at_least(1, cases=cases, jobs=jobs)
-    _at_least(0, seed=seed)
+    max_cases, max_jobs, max_seed, _ = _limits()
+    _in_range(1, max_cases, cases=cases)
+    _in_range(1, max_jobs, jobs=jobs)
+    _in_range(0, max_seed, seed=seed)
     if preset is not None and preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     check_writable(out, folder=True)
@@ -184,8 +301,12 @@ def data_prepare(
     from vdmadrl.data.preprocess import PreprocessConfig
     from vdmadrl.io import check_writable
 
-    _at_least(1, max_cases=max_cases, min_steps=min_steps, max_steps=max_steps, jobs=jobs)
-    _at_least(0, min_anesthesia_min=min_anesthesia_min, split_seed=split_seed)
+    _, max_jobs, max_seed, _ = _limits()
+    _at_least(1, max_cases=max_cases)
+    _in_range(1, 100_000, min_steps=min_steps, max_steps=max_steps)
+    _in_range(1, max_jobs, jobs=jobs)
+    _at_least(0, min_anesthesia_min=min_anesthesia_min)
+    _in_range(0, max_seed, split_seed=split_seed)
     given = lambda **kw: {k: v for k, v in kw.items() if v is not None}  # noqa: E731
     cfg = PrepareConfig(
         cohort=CohortConfig(department=department, require_art_mbp=require_art_mbp,
@@ -253,11 +374,12 @@ def sim_fit(
     from vdmadrl.config import ReproduceConfig
     from vdmadrl.data.dataset import load_dataset
     from vdmadrl.io import check_writable
+    from vdmadrl.marl.config import MAX_ENSEMBLE, MAX_LEVELS
     from vdmadrl.sim.compare import fit_model
 
-    _at_least(2, levels=levels)
-    _at_least(0, seed=seed)
-    _at_least(1, ensemble=ensemble)
+    _in_range(2, MAX_LEVELS, levels=levels)
+    _in_range(0, _limits()[2], seed=seed)
+    _in_range(1, MAX_ENSEMBLE, ensemble=ensemble)
     levels = ReproduceConfig().n_levels if levels is None else levels
     params = _params(param)
     unknown = sorted(set(params) - {model})
@@ -284,7 +406,7 @@ def sim_compare(
     from vdmadrl.io import check_writable
     from vdmadrl.sim.compare import compare_models
 
-    _at_least(0, seed=seed)
+    _in_range(0, _limits()[2], seed=seed)
     check_writable(out, folder=True)
     names = tuple(m.strip() for m in models.split(",") if m.strip())
     with _progress("compare", unit="model") as progress:
@@ -318,14 +440,14 @@ def train_cmd(
     """Train one mixer in one mode: checkpoints, config.json and metrics.csv in OUT."""
     import dataclasses
 
-    from tqdm.auto import tqdm
-
     from vdmadrl.commands import train_run
     from vdmadrl.config import override, resolve
-    from vdmadrl.io import check_writable
+    from vdmadrl.io import check_writable, folder_lock
 
-    _at_least(1, batch_cases=batch_cases)
-    _at_least(0, seed=seed, cql_alpha=cql_alpha)
+    _, _, max_seed, max_batch_cases = _limits()
+    _in_range(1, max_batch_cases, batch_cases=batch_cases)
+    _in_range(0, max_seed, seed=seed)
+    _at_least(0, cql_alpha=cql_alpha)
     check_writable(out, folder=True)
     mixer_class(mixer)  # an unknown name fails here, naming the registered ones
     preset_cfg = resolve(preset)
@@ -333,19 +455,17 @@ def train_cmd(
     batch_cases = preset_cfg.batch_cases if batch_cases is None else batch_cases
     if cql_alpha is not None:
         cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, cql_alpha=cql_alpha))
-    bar = None
+    bar = _Bar(f"{mixer} {mode}", "case" if mode == "online" else "update")
 
     def progress(done: int, total: int, info: dict) -> None:
-        nonlocal bar
-        if bar is None:
-            bar = tqdm(total=total, desc=f"{mixer} {mode}", unit="case" if mode == "online" else "update",
-                       dynamic_ncols=True)
-        bar.n = done
-        bar.set_postfix({k: f"{v:.3g}" for k, v in info.items() if isinstance(v, float)}, refresh=True)
+        bar.update(done, total, postfix={k: f"{v:.3g}" for k, v in info.items()
+                                         if isinstance(v, float)})
 
-    res = train_run(data, sim, out, mixer=mixer, mode=mode, seed=seed, config=cfg,
-                    batch_cases=batch_cases, resume=resume, progress=progress)
-    if bar is not None:
+    try:
+        with folder_lock(out), _disk_full_under(out):  # one run per folder
+            res = train_run(data, sim, out, mixer=mixer, mode=mode, seed=seed, config=cfg,
+                            batch_cases=batch_cases, resume=resume, progress=progress)
+    finally:  # an error goes on a line of its own
         bar.close()
     typer.echo(f"{res.n_updates} updates, {res.env_steps} env steps; run: {out}")
 
@@ -367,10 +487,11 @@ def train_reference_cmd(
     """Offline reference: one d3rlpy learner over all (propofol, remifentanil) level pairs,
     on the same training transitions as `train --mode offline`; `evaluate --run OUT` reads it."""
     from vdmadrl.io import check_writable
+    from vdmadrl.marl.config import MAX_UPDATES
     from vdmadrl.marl.reference import ReferenceConfig, train_reference
 
-    _at_least(1, n_steps=n_steps, log_every=log_every)
-    _at_least(0, seed=seed)
+    _in_range(1, MAX_UPDATES, n_steps=n_steps, log_every=log_every)
+    _in_range(0, _limits()[2], seed=seed)
     check_writable(out, folder=True)
     cfg = ReferenceConfig(algo=algo, **({} if n_steps is None else {"n_steps": n_steps}),
                           **({} if log_every is None else {"log_every": log_every}))
@@ -459,32 +580,31 @@ def reproduce_cmd(
     from vdmadrl.io import check_writable
     from vdmadrl.pipeline import reproduce
 
-    _at_least(1, jobs=jobs)
-    _at_least(0, seed=seed)
+    _, max_jobs, max_seed, _ = _limits()
+    _in_range(1, max_jobs, jobs=jobs)
+    _in_range(0, max_seed, seed=seed)
     check_writable(out, folder=True)
     depts = None if departments is None else tuple(d.strip() for d in departments.split(",") if d.strip())
     cfg = resolve(preset, seed=seed, jobs=jobs, executor=executor, departments=depts, settings=set_)
-    bars: dict = {}
-    from tqdm.auto import tqdm
+    bars: dict[str, _Bar] = {}
 
-    def progress(stage: str, done: float, total: int, resumed: float = 0.0) -> None:
+    def progress(stage: str, done: float, total: int, resumed: float | None = None) -> None:
         # the parallel stages (patient models, train, evaluate) move by the cost-weighted
         # fraction of their work done, so a bar over hour-long stages shows tenths; the work
-        # resumed stages had done before is the bar's initial value, out of its rate
+        # resumed stages had done before is the bar's starting point, out of its rate
         bar = bars.get(stage)
         if bar is None:
             unit = {"compare": "model", "patient": "stage", "train": "stage",
                     "evaluate": "stage"}.get(stage.split()[0], "case")
-            bar = bars[stage] = tqdm(total=total, desc=stage, unit=unit, dynamic_ncols=True)
-        bar.n = int(done) if float(done).is_integer() else round(done, 1)
-        bar.initial = min(resumed, done)
-        bar.refresh()
-        if done >= total:
-            bar.close()
+            bar = bars[stage] = _Bar(stage, unit)
+        bar.update(done, total, resumed)
 
-    result = reproduce(cfg, out, source=source, force=force, progress=progress)
-    for bar in bars.values():
-        bar.close()
+    try:
+        with _disk_full_under(out):
+            result = reproduce(cfg, out, source=source, force=force, progress=progress)
+    finally:
+        for bar in bars.values():
+            bar.close()
     for dept, why in result.skipped_departments.items():
         typer.echo(f"{dept}: {why}")
     for stage, sec in result.timings.items():

@@ -39,7 +39,7 @@ from vdmadrl.data.vitalfile import (
     packed_vital_track_names,
     read_vital_header,
 )
-from vdmadrl.io import atomic_path, write_text
+from vdmadrl.io import atomic_path, damaged, load_npz, write_text
 
 __all__ = [
     "CLINICAL_COLUMNS",
@@ -109,12 +109,17 @@ class CaseRecords:
 
     @classmethod
     def from_npz(cls, path: Path) -> CaseRecords:
-        with np.load(path, allow_pickle=False) as z:
+        """Read a cached case (:meth:`to_npz`); a damaged file is a ValueError naming it."""
+        z = load_npz(path, what="cached VitalDB case",
+                     required=("names", "units", "caseid", "duration_s"))
+        try:
             names = [str(n) for n in z["names"]]
             units = [str(u) for u in z["units"]]
             tracks = {n: (z[f"t{i}"], z[f"v{i}"]) for i, n in enumerate(names)}
             return cls(int(z["caseid"]), tracks, dict(zip(names, units, strict=True)),
                        float(z["duration_s"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise damaged(path, "cached VitalDB case", exc) from None
 
 
 def read_case_file(path: str | Path, tracks: Sequence[str], *, caseid: int | None = None,
@@ -141,6 +146,8 @@ def read_case_file(path: str | Path, tracks: Sequence[str], *, caseid: int | Non
     if kind and kind != "truncated":
         raise CaseReadError(f"case {cid}: {path.name}: {problem}")
     cut_early = f"case {cid}: {path.name} is truncated before its first record ({problem})"
+    if path.suffix in (".csv", ".parquet"):
+        _check_table_has_rows(path, cid)
     try:
         vf = vitaldb.VitalFile(str(path), list(tracks), interval=interval_s)
     except Exception as exc:  # the package raises many types on corrupt input
@@ -154,6 +161,25 @@ def read_case_file(path: str | Path, tracks: Sequence[str], *, caseid: int | Non
         records.truncated = _truncation_loss(path, problem, records, tracks,
                                              float(vf.dtstart or 0.0))
     return records
+
+
+def _check_table_has_rows(path: Path, cid: int) -> None:
+    """A ``.csv`` / ``.parquet`` case file must hold records (the vitaldb package divides by
+    their count: a header alone gives ``ZeroDivisionError``)."""
+    try:
+        if path.suffix == ".csv":
+            n = len(pd.read_csv(path, nrows=1))
+        else:
+            import pyarrow.parquet as pq
+
+            n = pq.ParquetFile(path).metadata.num_rows
+    except pd.errors.EmptyDataError:
+        raise CaseReadError(f"case {cid}: {path.name}: empty file (no header, no records)") from None
+    except Exception as exc:
+        raise CaseReadError(f"case {cid}: cannot read {path.name}: {type(exc).__name__}: "
+                            f"{str(exc).strip().splitlines()[0] if str(exc).strip() else ''}") from None
+    if n == 0:
+        raise CaseReadError(f"case {cid}: {path.name} holds a header and no records")
 
 
 def _truncation_loss(path: Path, problem: str, records: CaseRecords, tracks: Sequence[str],
@@ -288,6 +314,9 @@ class LocalSource:
         self.root = Path(root)
         if not self.root.is_dir():
             raise FileNotFoundError(f"source folder {self.root} does not exist")
+        from vdmadrl.physiology.synth import check_complete
+
+        check_complete(self.root)  # never half a synthetic cohort
         self.name = str(self.root)
         self._clinical_path = Path(clinical) if clinical else self._find_clinical()
         self._files: dict[int, Path] | None = None
@@ -303,8 +332,21 @@ class LocalSource:
             "write one with the VitalDB /cases columns")
 
     def clinical_table(self) -> pd.DataFrame:
-        return normalize_clinical_table(pd.read_csv(self._clinical_path, low_memory=False),
-                                        source=str(self._clinical_path))
+        """The clinical table, normalized.
+
+        Raises:
+            ValueError: the file is empty or not a CSV table (the message names it).
+        """
+        path = self._clinical_path
+        try:
+            table = pd.read_csv(path, low_memory=False)
+        except pd.errors.EmptyDataError:
+            raise ValueError(f"clinical table {path} is empty (0 bytes or no header); write "
+                             "one with the VitalDB /cases columns") from None
+        except (UnicodeDecodeError, pd.errors.ParserError) as exc:
+            raise ValueError(f"clinical table {path} is not a CSV table or is damaged "
+                             f"({type(exc).__name__})") from None
+        return normalize_clinical_table(table, source=str(path))
 
     def case_files(self) -> dict[int, Path]:
         """caseid -> file, preferring ``.vital`` over ``.parquet`` over ``.csv``."""
@@ -466,9 +508,13 @@ class VitalDBSource:
         asked_path = path.with_suffix(".tracks")
         asked = set(asked_path.read_text().split("\n")) - {""} if asked_path.exists() else set()
         if path.exists() and set(tracks) <= asked:
-            rec = CaseRecords.from_npz(path)
-            rec.tracks = {k: v for k, v in rec.tracks.items() if k in tracks}
-            return rec
+            try:
+                rec = CaseRecords.from_npz(path)
+            except ValueError as exc:  # a damaged cache entry is downloaded again
+                log.warning("%s; downloading case %d again", exc, caseid)
+            else:
+                rec.tracks = {k: v for k, v in rec.tracks.items() if k in tracks}
+                return rec
         want = sorted(asked | set(tracks))
         log.info("case %d: downloading %d tracks", caseid, len(want))
         try:
