@@ -2,7 +2,7 @@
 
 Every function takes the samples of ONE case (equally spaced, 30 s apart unless ``dt_s`` says
 otherwise) and returns a number. Missing samples (NaN) are skipped; a case with no valid
-sample gives NaN. The definitions follow ``shared/reference/pkpd.md`` §5:
+sample gives NaN. The definitions, with their published sources:
 
 * the paper's cumulative reward, CR (Li et al., arXiv:2504.04765): the sum over a case of
   the shared reward ``exp(-(BIS - 50)^2 / (2 * 20^2))`` of each step's outcome;
