@@ -67,8 +67,106 @@ def test_one_source_per_fact():
     assert _defining(r"^\s*(DT_S|_?STEP_S|dt_s|step_s)\s*(:\s*float)?\s*=\s*30(\.0)?\b") == ["signals.py"]
     # the mixer names: only the registry spells the seven keys out
     assert _defining(r"[\"']cw_qmix[\"'].*[\"']ow_qmix[\"']") == []
-    assert _defining(r"MixerSpec\(\"cw_qmix\"") == ["marl/registry.py"]
+    assert _defining(r"_paper\(\"cw_qmix\"") == ["marl/registry.py"]
     assert _defining(r"[\"']CW-QMIX[\"']") == ["marl/registry.py"]
     # track units: the unit strings of the Orchestra tracks live in signals.py only
     assert _defining(r"mcg/mL") == ["signals.py"]                # VitalDB's own spelling
     assert _defining(r"TRACK_UNITS\s*(:[^=]*)?=") == ["signals.py"]
+
+
+LAYERS: tuple[tuple[str, ...], ...] = (
+    ("io", "signals", "seeds", "checks", "registry", "resources"),
+    ("data", "stages"),
+    ("physiology",),
+    ("sim",),
+    ("marl",),
+    ("eval",),
+    ("config",),
+    ("commands",),
+    ("pipeline",),
+    ("cli",),
+)
+"""The package's floors, lowest first (``docs/ARCHITECTURE.md``): a module may import its own
+floor and those below it, never one above."""
+
+
+def _floor(module: str) -> int:
+    """The floor of ``vdmadrl.<room>[...]`` (``vdmadrl`` itself: the top)."""
+    parts = module.split(".")
+    if len(parts) < 2:
+        return len(LAYERS)
+    for i, rooms in enumerate(LAYERS):
+        if parts[1] in rooms:
+            return i
+    raise AssertionError(f"{module}: its room {parts[1]!r} is on no floor of LAYERS; add it")
+
+
+def _all_imports(path: Path) -> list[tuple[int, str]]:
+    """Every vdmadrl module ``path`` imports, at module level or inside a function, with
+    the line."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name) for a in node.names if a.name.startswith("vdmadrl")]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("vdmadrl"):
+            out.append((node.lineno, node.module))
+    return out
+
+
+def test_no_import_runs_up_the_floors():
+    """No module imports a module of a higher floor, at module level or inside a function
+    (a function-level import upward is the back arrow that hides a cycle)."""
+    bad = []
+    for path in sorted(SRC.rglob("*.py")):
+        here = _module(path)
+        for line, target in _all_imports(path):
+            if _floor(target) > _floor(here):
+                bad.append(f"{path.relative_to(SRC.parent)}:{line}: {here} -> {target}")
+    assert not bad, "imports up the floors:\n" + "\n".join(bad)
+
+
+def test_floors_know_every_room():
+    """Every top-level module and package of src/vdmadrl is on a floor."""
+    for path in SRC.iterdir():
+        if path.name.startswith(("_", ".")) or path.suffix not in (".py", ""):
+            continue
+        _floor(f"vdmadrl.{path.stem}")
+
+
+def test_the_floor_check_fails_on_an_import_upward(tmp_path):
+    """The check itself: a physiology module importing eval is caught."""
+    f = tmp_path / "x.py"
+    f.write_text("def f():\n    from vdmadrl.eval.policies import PIDPolicy\n")
+    ((line, target),) = _all_imports(f)
+    assert (line, target) == (2, "vdmadrl.eval.policies")
+    assert _floor(target) > _floor("vdmadrl.physiology.x")
+
+
+def test_no_cycle_through_function_level_imports():
+    """The whole import graph, imports inside functions included, is a DAG: no function-level
+    import hides a cycle that module-level imports would show."""
+    files = {_module(p): p for p in SRC.rglob("*.py")}
+
+    def resolve(target: str) -> str:  # ``from vdmadrl.x import name``: the module x
+        while target and target not in files:
+            target = target.rpartition(".")[0]
+        return target
+
+    graph = {m: {resolve(t) for _, t in _all_imports(p)} - {m, ""} for m, p in files.items()}
+    state: dict[str, int] = {}
+    path: list[str] = []
+
+    def visit(m: str) -> None:
+        state[m] = 1
+        path.append(m)
+        for n in sorted(graph[m]):
+            if state.get(n) == 1:
+                raise AssertionError("import cycle: " + " -> ".join([*path[path.index(n):], n]))
+            if n not in state:
+                visit(n)
+        path.pop()
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m)

@@ -403,8 +403,8 @@ def sim_compare(
 ) -> None:
     """The paper's Tables I/II (RMSE and R2 per feature, test split) and Figs. 5-7."""
     from vdmadrl.data.dataset import load_dataset
+    from vdmadrl.eval.model_report import compare_models
     from vdmadrl.io import check_writable
-    from vdmadrl.sim.compare import compare_models
 
     _in_range(0, _limits()[2], seed=seed)
     check_writable(out, folder=True)
@@ -486,9 +486,10 @@ def train_reference_cmd(
 ) -> None:
     """Offline reference: one d3rlpy learner over all (propofol, remifentanil) level pairs,
     on the same training transitions as `train --mode offline`; `evaluate --run OUT` reads it."""
+    from vdmadrl.commands import train_reference
     from vdmadrl.io import check_writable
     from vdmadrl.marl.config import MAX_UPDATES
-    from vdmadrl.marl.reference import ReferenceConfig, train_reference
+    from vdmadrl.marl.reference import ReferenceConfig
 
     _in_range(1, MAX_UPDATES, n_steps=n_steps, log_every=log_every)
     _in_range(0, _limits()[2], seed=seed)

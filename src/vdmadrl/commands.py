@@ -9,7 +9,11 @@ from pathlib import Path
 
 from vdmadrl.io import atomic_path, write_json
 
-__all__ = ["evaluate_runs", "train_run", "train_runs_stacked"]
+__all__ = ["INPUTS_FILE", "evaluate_runs", "train_reference", "train_run", "train_runs_stacked",
+           "write_run_inputs"]
+
+INPUTS_FILE = "inputs.json"
+"""A run folder's record of what it was trained on (:func:`write_run_inputs`)."""
 
 
 def train_run(data: str | Path, sim_dir: str | Path, out: str | Path, *, mixer: str, mode: str,
@@ -122,8 +126,11 @@ class _RunSetup:
     case_ids: object
 
     @classmethod
-    def load(cls, data: str | Path, sim_dir: str | Path, config, *, mixer: str, mode: str,
-             seeds: Sequence[int]) -> _RunSetup:
+    def load(cls, data: str | Path, sim_dir: str | Path, config, *, mixer: str | None,
+             mode: str, seeds: Sequence[int]) -> _RunSetup:
+        """One config per seed (``config`` with ``mode``, the seed and, unless None,
+        ``mixer``), the training split of ``data``, the simulator of ``sim_dir`` and the
+        run's action levels."""
         import numpy as np
         import torch
 
@@ -134,8 +141,8 @@ class _RunSetup:
 
         torch.set_num_threads(1)
         base = config or TrainConfig()
-        configs = [dataclasses.replace(base, mode=mode, seed=int(s),
-                                       learner=dataclasses.replace(base.learner, mixer=mixer))
+        learner = base.learner if mixer is None else dataclasses.replace(base.learner, mixer=mixer)
+        configs = [dataclasses.replace(base, mode=mode, seed=int(s), learner=learner)
                    for s in seeds]
         train = load_dataset(data, split="train")
         sim = load_simulator(sim_dir)
@@ -152,9 +159,62 @@ class _RunSetup:
             save_run_levels(out, self.levels)
         else:
             (out / LEVELS_FILE).unlink(missing_ok=True)
-        write_json(out / "inputs.json", {
-            "data": str(data), "sim": str(sim_dir),
-            "replicate": int(seed if replicate is None else replicate), "variant": variant})
+        write_run_inputs(out, data=data, sim_dir=sim_dir,
+                         replicate=seed if replicate is None else replicate, variant=variant)
+
+
+def write_run_inputs(out: str | Path, *, data: str | Path, sim_dir: str | Path, replicate: int,
+                     variant: str = "") -> Path:
+    """A run folder's ``inputs.json``, written by every trainer: the dataset and simulator it
+    was trained on, its replicate label in a grid and its ablation variant (``""``: none);
+    the evaluation labels the run ``"[<variant>:]<mixer>/<mode>/seed<replicate>"``."""
+    path = Path(out) / INPUTS_FILE
+    write_json(path, {"data": str(data), "sim": str(sim_dir), "replicate": int(replicate),
+                      "variant": variant})
+    return path
+
+
+def train_reference(data: str | Path, sim_dir: str | Path, out: str | Path, *,
+                    algo: str = "cql", seed: int = 0, n_steps: int | None = None,
+                    config=None, replicate: int | None = None, variant: str = "",
+                    progress: Callable[[int, int, dict], None] | None = None) -> Path:
+    """`vdmadrl train-reference`: one d3rlpy learner (:mod:`vdmadrl.marl.reference`) on a
+    dataset's training transitions.
+
+    The transitions are the offline mode's, with the paper's defaults (the simulator's
+    levels, state encoding and reward), loaded by the same set-up as :func:`train_run`, so
+    the reference and ``vdmadrl train --mode offline`` learn from the same numbers.
+
+    Args:
+        data: the dataset (Parquet).
+        sim_dir: a simulator folder from `vdmadrl sim fit`.
+        out: the run folder (created; an earlier run there is refused).
+        algo, n_steps: replace those of ``config``.
+        seed: the run's seed.
+        config: the other settings (a :class:`~vdmadrl.marl.reference.ReferenceConfig`;
+            default its defaults).
+        replicate, variant: as for :func:`train_run`.
+        progress: ``progress(steps_done, n_steps, mean_losses)`` every ``log_every`` steps.
+    Returns:
+        ``out``.
+    """
+    from vdmadrl.marl.buffer import TransitionSet
+    from vdmadrl.marl.reference import ReferenceConfig
+    from vdmadrl.marl.reference import train_reference as fit_into_folder
+    from vdmadrl.sim.training import training_transitions
+
+    if seed < 0:
+        raise ValueError(f"seed must be >= 0, got {seed}")
+    cfg = dataclasses.replace(config or ReferenceConfig(), algo=algo,
+                              **({} if n_steps is None else {"n_steps": n_steps}))
+    out = Path(out)
+    setup = _RunSetup.load(data, sim_dir, None, mixer=None, mode="offline", seeds=[seed])
+    ts = TransitionSet.from_transitions(training_transitions(setup.sim, setup.train,
+                                                             setup.configs[0]))
+    fit_into_folder(ts, setup.levels.n_levels, out, cfg, seed=seed, progress=progress)
+    write_run_inputs(out, data=data, sim_dir=sim_dir,
+                     replicate=seed if replicate is None else replicate, variant=variant)
+    return out
 
 
 def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str | Path],
@@ -197,9 +257,8 @@ def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str 
     from vdmadrl.data.dataset import load_dataset
     from vdmadrl.eval.metrics import case_metrics
     from vdmadrl.eval.ope import ope_estimates
-    from vdmadrl.eval.policies import ClinicianAdapter, PIDConfig, PIDPolicy
+    from vdmadrl.eval.policies import ClinicianAdapter, PIDConfig, PIDPolicy, load_policy
     from vdmadrl.eval.rollout import evaluate_policies
-    from vdmadrl.marl.reference import run_policy
     from vdmadrl.sim.dynamics import TruePatientDynamics
     from vdmadrl.sim.env import BatchedAnesthesiaEnv, CaseTable
     from vdmadrl.sim.simulator import load_simulator
@@ -223,7 +282,7 @@ def evaluate_runs(data: str | Path, sim_dir: str | Path, run_dirs: Sequence[str 
         return BatchedAnesthesiaEnv(dynamics, cases, sim.encoder, sim.levels, batch_size=1)
 
     envs = {"learned": env(sim.dynamics())}
-    agents = [run_policy(d) for d in run_dirs]  # trained agents, or a d3rlpy reference
+    agents = [load_policy(d) for d in run_dirs]  # trained agents, or a d3rlpy reference
     policies = list(agents)
     pid = PIDConfig(rftn_ml_per_ppf_ml=PIDPolicy.ratio_from_dataset(df[df["split"] == "train"]))
     policies.append(PIDPolicy(pid))

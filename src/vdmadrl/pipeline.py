@@ -44,6 +44,7 @@ __all__ = [
     "simulator_stage",
     "stacked_train_stage",
     "synth_stage",
+    "train_seed_name",
     "train_stage",
 ]
 
@@ -94,7 +95,7 @@ def compare_stage(data: Path, out: Path, *, models: Sequence[str], params: dict[
                   seed: int, progress: Progress | None = None) -> dict:
     """`sim compare`: the paper's Tables I/II and Figs. 5-7 for one department."""
     from vdmadrl.data.dataset import load_dataset
-    from vdmadrl.sim.compare import compare_models
+    from vdmadrl.eval.model_report import compare_models
 
     res = compare_models(load_dataset(data), out, models=tuple(models),
                          params={k: v for k, v in params.items() if k in models}, seed=seed,
@@ -221,14 +222,12 @@ def reference_stage(data: Path, sim_dir: Path, out: Path, *, algo: str, n_steps:
                     replicate: int, variant: str, mixer: str, mode: str) -> dict:
     """One d3rlpy reference run (`vdmadrl train-reference`) from scratch, labelled with its
     replicate and variant (``mixer`` and ``mode`` label the stage for the report)."""
-    from vdmadrl.io import write_json
-    from vdmadrl.marl.reference import train_reference
+    from vdmadrl.commands import train_reference
 
     if out.exists():
         shutil.rmtree(out)
-    train_reference(data, sim_dir, out, algo=algo, seed=seed, n_steps=n_steps)
-    write_json(out / "inputs.json", {"data": str(data), "sim": str(sim_dir),
-                                     "replicate": int(replicate), "variant": variant})
+    train_reference(data, sim_dir, out, algo=algo, seed=seed, n_steps=n_steps,
+                    replicate=replicate, variant=variant)
     return {"n_updates": int(n_steps), "env_steps": 0, "out": str(out)}
 
 
@@ -262,6 +261,13 @@ class ReproduceResult:
     """department -> why it had no data."""
 
 
+def train_seed_name(department: str, mixer: str, mode: str, replicate: int) -> str:
+    """The child seed's name of one training run, ``train/<department>/<mixer>/<mode>/
+    <replicate>`` (a d3rlpy reference's ``mixer`` is its algorithm, its mode offline): the
+    same in every ablation variant, so the variants are paired."""
+    return f"train/{department}/{mixer}/{mode}/{replicate}"
+
+
 def seed_plan(config) -> SeedPlan:
     """Every child seed of ``config``'s run, resolved up front (for ``config.json``)."""
     plan = SeedPlan(config.seed)
@@ -274,7 +280,7 @@ def seed_plan(config) -> SeedPlan:
         for mixer in config.mixers:
             for mode in config.modes:
                 for rep in config.seeds:
-                    plan.seed(f"train/{dept}/{mixer}/{mode}/{rep}")
+                    plan.seed(train_seed_name(dept, mixer, mode, rep))
         plan.seed(f"evaluate/{dept}")
     return plan
 
@@ -432,7 +438,7 @@ def _train_stages(config, plan: SeedPlan, out: Path, d: _Department) -> dict[str
                 f"train-{tag}-offline-s{rep}", reference_stage,
                 {"data": d.data, "sim_dir": d.sim, "out": base / f"offline-s{rep}",
                  "algo": reference, "n_steps": train.offline.n_updates,
-                 "seed": plan.seed(f"train/{d.name}/{reference}/offline/{rep}"),
+                 "seed": plan.seed(train_seed_name(d.name, reference, "offline", rep)),
                  "replicate": int(rep), "variant": variant, "mixer": f"d3rlpy_{reference}",
                  "mode": "offline"},
                 [base / f"offline-s{rep}" / "model.pt"], after=[f"simulator-{d.name}"],
@@ -445,7 +451,7 @@ def _train_stages(config, plan: SeedPlan, out: Path, d: _Department) -> dict[str
                 {"data": d.data, "sim_dir": d.sim,
                  "outs": [base / f"{mixer}-{mode}-s{rep}" for rep in config.seeds],
                  "mixer": mixer, "mode": mode,
-                 "seeds": [plan.seed(f"train/{d.name}/{mixer}/{mode}/{rep}")
+                 "seeds": [plan.seed(train_seed_name(d.name, mixer, mode, rep))
                            for rep in config.seeds],
                  "replicates": [int(rep) for rep in config.seeds], "config": train,
                  "batch_cases": config.batch_cases, **({"variant": variant} if variant else {})},
@@ -458,7 +464,7 @@ def _train_stages(config, plan: SeedPlan, out: Path, d: _Department) -> dict[str
             f"train-{tag}-{mixer}-{mode}-s{rep}", train_stage,
             {"data": d.data, "sim_dir": d.sim, "out": base / f"{mixer}-{mode}-s{rep}",
              "mixer": mixer, "mode": mode,
-             "seed": plan.seed(f"train/{d.name}/{mixer}/{mode}/{rep}"),
+             "seed": plan.seed(train_seed_name(d.name, mixer, mode, rep)),
              "replicate": int(rep), "config": train, "batch_cases": config.batch_cases,
              **({"variant": variant} if variant else {})},
             [base / f"{mixer}-{mode}-s{rep}" / "model.pt"], after=[f"simulator-{d.name}"],

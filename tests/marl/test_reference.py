@@ -11,17 +11,14 @@ import torch
 
 pytest.importorskip("d3rlpy")
 
-from vdmadrl.marl.losses import joint_actions
+from vdmadrl.commands import train_reference
+from vdmadrl.eval.policies import ReferencePolicy, load_policy
+from vdmadrl.marl.losses import joint_actions, joint_index, joint_levels
 from vdmadrl.marl.reference import (
     ReferenceConfig,
-    ReferencePolicy,
     fit_reference,
-    joint_index,
-    joint_levels,
     mdp_dataset,
     reference_observation,
-    run_policy,
-    train_reference,
 )
 
 
@@ -132,7 +129,7 @@ def test_a_tiny_run_writes_its_files_and_its_policy_evaluates(toy_run):
     assert [int(r.split(",")[0]) for r in (run / "metrics.csv").read_text().splitlines()[1:]] == [10, 20]
     assert json.loads((run / "inputs.json").read_text())["replicate"] == 3
 
-    pol = run_policy(run)
+    pol = load_policy(run)
     assert isinstance(pol, ReferencePolicy)
     assert (pol.meta.name, pol.meta.mixer, pol.meta.mode, pol.meta.seed) == \
         ("d3rlpy_cql/offline/seed3", "d3rlpy_cql", "offline", 3)

@@ -7,16 +7,15 @@ import pandas as pd
 import pytest
 import torch
 
+from vdmadrl.eval.model_report import compare_models, write_tables
 from vdmadrl.signals import NEXT_STATE
 from vdmadrl.sim.compare import (
     Predictions,
     column_winners,
-    compare_models,
     fit_model,
     open_loop,
     per_case_metrics,
     score_predictions,
-    write_tables,
 )
 from vdmadrl.sim.registry import MODEL_NAMES
 from vdmadrl.sim.simulator import load_simulator

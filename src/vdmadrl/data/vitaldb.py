@@ -44,17 +44,40 @@ from vdmadrl.io import atomic_path, damaged, load_npz, write_text
 __all__ = [
     "CLINICAL_COLUMNS",
     "FILE_PROBLEMS",
+    "PARTIAL_MARK",
     "CaseReadError",
     "CaseRecords",
     "CaseSource",
     "LocalSource",
     "VitalDBSource",
+    "check_complete",
     "default_cache_dir",
     "file_problem",
     "normalize_clinical_table",
     "open_source",
     "read_case_file",
 ]
+
+PARTIAL_MARK = ".synth-partial.json"
+"""In a cohort folder while :func:`vdmadrl.physiology.synth.synthesize` writes
+it (removed when the cohort is whole)."""
+
+
+def check_complete(folder: str | os.PathLike[str]) -> None:
+    """Refuse a cohort folder that :func:`vdmadrl.physiology.synth.synthesize` did not finish
+    writing.
+
+    Raises:
+        ValueError: ``folder`` holds the mark of a cohort being written (or stopped while
+            it was: killed, a full disk); the message says to rerun the command that wrote it.
+    """
+    mark = Path(folder) / PARTIAL_MARK
+    if mark.exists():
+        raise ValueError(f"{folder} holds a synthetic cohort that was not finished ({mark.name} "
+                         "is there: its run was stopped or is still running); rerun the command "
+                         "that wrote it (`vdmadrl data synth` or `vdmadrl reproduce`) to redo it")
+
+
 
 log = logging.getLogger(__name__)
 
@@ -314,8 +337,6 @@ class LocalSource:
         self.root = Path(root)
         if not self.root.is_dir():
             raise FileNotFoundError(f"source folder {self.root} does not exist")
-        from vdmadrl.physiology.synth import check_complete
-
         check_complete(self.root)  # never half a synthetic cohort
         self.name = str(self.root)
         self._clinical_path = Path(clinical) if clinical else self._find_clinical()

@@ -13,44 +13,16 @@ import pandas as pd
 from vdmadrl.eval.report import Table
 from vdmadrl.eval.tables import format_number
 from vdmadrl.signals import SIGNALS
+from vdmadrl.sim.compare import column_contenders, column_winners, complete_rows
 
 __all__ = [
-    "column_contenders",
+    "column_contenders",  # the winners' rule (vdmadrl.sim.compare), handed on
     "column_winners",
     "complete_rows",
     "funnel_table",
     "patient_model_table",
     "patient_model_tables",
 ]
-
-
-
-
-def complete_rows(table: pd.DataFrame) -> pd.Index:
-    """Models (rows) with a value for every feature column: their ``"total"`` is comparable."""
-    feats = [c for c in table.columns if c != "total"]
-    return table.index[table[feats].notna().all(axis=1)]
-
-
-def column_contenders(table: pd.DataFrame, column: str) -> pd.Series:
-    """The values competing in ``column``: the models with one; the ``"total"`` is
-    contested only by the models that predict every feature (:func:`complete_rows`)."""
-    col = table[column].dropna()
-    return col[col.index.isin(complete_rows(table))] if column == "total" else col
-
-
-def column_winners(table: pd.DataFrame, best: str) -> dict[str, str]:
-    """The winning model of each feature column of a comparison table (models x features):
-    ``best`` is "min" (RMSE) or "max" (R^2). A column with fewer than two contenders, or
-    where all tie, has no winner."""
-    if best not in ("min", "max"):
-        raise ValueError(f"best must be 'min' or 'max', got {best!r}")
-    out = {}
-    for feat in table.columns:
-        col = column_contenders(table, feat)
-        if len(col) >= 2 and col.max() != col.min():
-            out[feat] = str(col.idxmin() if best == "min" else col.idxmax())
-    return out
 
 
 def patient_model_table(name: str, title: str, table: pd.DataFrame, *, best: str,

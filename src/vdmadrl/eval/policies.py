@@ -25,6 +25,8 @@ Policies here:
   fixed ratio (:class:`PIDConfig`), in mL or, with ``levels``, on the agents' levels;
 * :class:`ClinicianAdapter`: the synthetic clinician of :mod:`vdmadrl.physiology` (effect-site
   targets through Orchestra-like TCI pumps);
+* :class:`ReferencePolicy`: a d3rlpy reference over the joint action
+  (:mod:`vdmadrl.marl.reference`), greedy; :func:`load_policy` loads either from a run folder;
 * :class:`ReplayPolicy`: the recorded doses of each case, open loop (how far the patient
   model is from the record under the same doses).
 
@@ -57,7 +59,10 @@ __all__ = [
     "PIDPolicy",
     "Policy",
     "PolicyMeta",
+    "ReferencePolicy",
     "ReplayPolicy",
+    "load_policy",
+    "run_meta",
 ]
 
 log = logging.getLogger(__name__)
@@ -209,18 +214,7 @@ class GreedyAgentPolicy:
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"run config {cfg_path} is damaged or not a run config "
                              f"(learner.mixer, mode, seed: {type(exc).__name__}: {exc})") from None
-        inputs = run_dir / "inputs.json"
-        variant = ""
-        if inputs.exists():  # a run of a grid is labelled by its replicate, not its child seed
-            info = read_json(inputs, what="training-run file", required=())
-            try:
-                seed = int(info.get("replicate", seed))
-            except (TypeError, ValueError):
-                raise ValueError(f"training-run file {inputs}: replicate "
-                                 f"{info.get('replicate')!r} is not a number") from None
-            variant = str(info.get("variant", ""))
-        label = f"{variant}:{mixer}/{mode}/seed{seed}" if variant else f"{mixer}/{mode}/seed{seed}"
-        meta = PolicyMeta(name or label, mixer=mixer, mode=mode, seed=seed)
+        meta = run_meta(run_dir, mixer=mixer, mode=mode, seed=seed, name=name)
         return cls(load_learner(model), meta, inputs=_run_inputs(cfg),
                    levels=load_run_levels(run_dir))
 
@@ -264,6 +258,115 @@ class GreedyAgentPolicy:
         if self.levels.per_kg:
             return self.levels.doses(a, weight_kg=obs.state_raw[:, _WEIGHT])
         return self.levels.doses(a)
+
+
+
+class ReferencePolicy:
+    """A fitted d3rlpy reference (:mod:`vdmadrl.marl.reference`) as an evaluation
+    :class:`Policy`: the greedy joint action of the d3rlpy Q network, split into the two drugs' levels (``"levels"``).
+
+    Args:
+        algo: a fitted d3rlpy discrete Q-learning algorithm (``predict(obs) -> (B,)``).
+        n_levels: K.
+        meta: its labels.
+
+    It also has :meth:`greedy_actions` (torch in and out, like
+    :meth:`~vdmadrl.marl.learner.Learner.greedy_actions`), which is what the off-policy
+    estimates call.
+    """
+
+    output: Literal["levels", "ml"] = "levels"
+
+    def __init__(self, algo: Any, n_levels: int, meta: Any) -> None:
+        self.algo = algo
+        self.n_levels = int(n_levels)
+        self.meta = meta
+
+    @classmethod
+    def from_run(cls, run_dir: str | Path, *, name: str | None = None) -> ReferencePolicy:
+        """Load a :func:`train_reference` folder, labelled ``"d3rlpy_<algo>/offline/seed<s>"``
+        (the seed: the replicate of ``inputs.json`` when there is one; ``"<variant>:"``
+        before it for a run of an ablation variant)."""
+        from vdmadrl.marl.reference import (
+            CONFIG_FILE,
+            D3RLPY_FILE,
+            KIND,
+            MODEL_FILE,
+            is_reference_run,
+            load_fitted,
+        )
+
+        run_dir = Path(run_dir)
+        for f in (CONFIG_FILE, D3RLPY_FILE, MODEL_FILE):
+            if not (run_dir / f).exists():
+                raise FileNotFoundError(f"{run_dir / f} does not exist; is {run_dir} a finished "
+                                        "reference run?")
+        if not is_reference_run(run_dir):
+            raise ValueError(f"{run_dir / CONFIG_FILE} is not a reference run's (kind {KIND!r})")
+        cfg = read_json(run_dir / CONFIG_FILE, what="run config",
+                        required=("seed", "mixer", "n_levels"))
+        meta = run_meta(run_dir, mixer=cfg["mixer"], mode="offline", seed=int(cfg["seed"]),
+                        name=name)
+        return cls(load_fitted(run_dir), int(cfg["n_levels"]), meta)
+
+    def joint_greedy(self, state: np.ndarray, last_actions: np.ndarray) -> np.ndarray:
+        """Greedy joint indices ``(B, S), (B, N) -> (B,)``."""
+        from vdmadrl.marl.reference import reference_observation
+
+        obs = reference_observation(state, last_actions, self.n_levels)
+        return np.asarray(self.algo.predict(obs), dtype=np.int64).reshape(-1)
+
+    def greedy_levels(self, state: np.ndarray, last_actions: np.ndarray) -> np.ndarray:
+        """Greedy levels ``(B, S), (B, N) -> (B, N)`` int64."""
+        from vdmadrl.marl.losses import joint_levels
+
+        n_agents = np.asarray(last_actions).shape[1]
+        return joint_levels(self.joint_greedy(state, last_actions), self.n_levels, n_agents)
+
+    def greedy_actions(self, state: Any, last_actions: Any) -> Any:
+        """:meth:`greedy_levels` on torch tensors (the Learner's signature)."""
+        import torch
+
+        a = self.greedy_levels(state.detach().cpu().numpy(), last_actions.detach().cpu().numpy())
+        return torch.from_numpy(a)
+
+    def reset(self, obs: Observation) -> None:
+        pass
+
+    def act(self, obs: Observation) -> np.ndarray:
+        return self.greedy_levels(obs.state, obs.last_actions)
+
+
+def load_policy(run_dir: str | Path) -> GreedyAgentPolicy | ReferencePolicy:
+    """The evaluation policy of a training run folder, whatever trained it: a
+    :class:`ReferencePolicy` for a d3rlpy reference run (``config.json`` of kind
+    ``"d3rlpy_reference"``), else the trained agents, :meth:`GreedyAgentPolicy.from_run`."""
+    from vdmadrl.marl.reference import is_reference_run
+
+    if is_reference_run(run_dir):
+        return ReferencePolicy.from_run(run_dir)
+    return GreedyAgentPolicy.from_run(run_dir)
+
+
+def run_meta(run_dir: str | Path, *, mixer: str, mode: str, seed: int,
+             name: str | None = None) -> PolicyMeta:
+    """A trained run's labels: ``"<mixer>/<mode>/seed<k>"``, where ``k`` is the run's
+    replicate in ``inputs.json`` when there is one (a run of a grid trains with a child seed
+    of the master seed, and is labelled by its replicate), prefixed by ``"<variant>:"`` for a
+    run of an ablation variant; ``name`` replaces the label."""
+    inputs = Path(run_dir) / "inputs.json"
+    variant = ""
+    if inputs.exists():
+        info = read_json(inputs, what="training-run file", required=())
+        try:
+            seed = int(info.get("replicate", seed))
+        except (TypeError, ValueError):
+            raise ValueError(f"training-run file {inputs}: replicate "
+                             f"{info.get('replicate')!r} is not a number") from None
+        variant = str(info.get("variant", ""))
+    label = f"{mixer}/{mode}/seed{seed}"
+    return PolicyMeta(name or (f"{variant}:{label}" if variant else label), mixer=mixer,
+                      mode=mode, seed=seed)
 
 
 def _run_inputs(cfg: dict[str, Any]) -> Any:

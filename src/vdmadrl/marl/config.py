@@ -19,7 +19,11 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from vdmadrl.checks import positive as _positive
+from vdmadrl.checks import within
 from vdmadrl.seeds import MAX_SEED
+from vdmadrl.sim.inputs import AGENT_INPUTS, InputsConfig
+from vdmadrl.sim.training import ENV_SOURCES, MAX_ENSEMBLE, MAX_LEVELS, TrainEnvConfig
 
 __all__ = [
     "AGENT_INPUTS",
@@ -42,23 +46,6 @@ __all__ = [
 ]
 
 
-def _positive(name: str, value: float) -> None:
-    if not value > 0:
-        raise ValueError(f"{name} must be > 0, got {value!r}")
-
-
-def within(name: str, value: Any, lo: float, hi: float) -> None:
-    """``value`` (a number, not a bool) must be in ``[lo, hi]``; else a ValueError naming
-    ``name`` and the range (the plausible ranges of sizes and budgets: a size of 1e12 is
-    refused here, before any work, not by a ``MemoryError`` hours later)."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ValueError(f"{name} must be a number in [{lo:,}, {hi:,}], got {value!r}")
-    if not value >= lo:
-        raise ValueError(f"{name} must be >= {lo:,}, got {value!r}")
-    if not value <= hi:
-        raise ValueError(f"{name} must be in [{lo:,}, {hi:,}], got {value!r}")
-
-
 MAX_WIDTH = 8192
 """The widest hidden layer a config may ask for (the paper's: 64)."""
 MAX_UPDATES = 100_000_000
@@ -68,10 +55,6 @@ MAX_BATCH = 65_536
 """The largest minibatch (transitions or chunks; the paper's: 128)."""
 MAX_BUFFER = 10_000_000
 """The largest replay buffer in transitions (the default: 200,000)."""
-MAX_LEVELS = 64
-"""The most action levels per drug (64 x 64 joint actions: ``max_joint_actions``'s default)."""
-MAX_ENSEMBLE = 100
-"""The most patient models in an ensemble."""
 
 
 RECURRENT_OPTIONS: frozenset[str] = frozenset({
@@ -275,111 +258,6 @@ class OfflineConfig:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
         within("n_updates", self.n_updates, 0, MAX_UPDATES)
         within("batch_size", self.batch_size, 1, MAX_BATCH)
-
-
-AGENT_INPUTS: tuple[str, ...] = ("bis_error", "bis_error_integral", "bis_error_slope", "time")
-"""Extra agent inputs (:class:`InputsConfig`): the BIS error ``(BIS - 50) / 50``, its running
-integral, its slope over the last step, and the time since the case's first record."""
-ENV_SOURCES: tuple[str, ...] = ("model", "physiology", "mixed")
-"""Where online training episodes run (:class:`TrainEnvConfig`)."""
-
-
-@dataclass(frozen=True)
-class InputsConfig:
-    """What each agent sees besides the encoded state and its previous action.
-
-    The paper's agents see the current encoded state only (the defaults). The options add
-    memory: :data:`AGENT_INPUTS` features appended to the state, a stack of the last
-    ``stack`` observations, or (``LearnerConfig.agent = "gru"``) a recurrent agent.
-    """
-
-    features: tuple[str, ...] = ()
-    """Any of :data:`AGENT_INPUTS`, appended in this order to the encoded state (definitions
-    and scales: :mod:`vdmadrl.sim.inputs`)."""
-    stack: int = 1
-    """Observations (state plus features) of the last ``stack`` steps, concatenated (1: the
-    current one only); steps before the case's first record repeat the first."""
-
-    def __post_init__(self) -> None:
-        bad = sorted(set(self.features) - set(AGENT_INPUTS))
-        if bad:
-            raise ValueError(f"unknown agent inputs {bad}; known: {list(AGENT_INPUTS)}")
-        if len(set(self.features)) != len(self.features):
-            raise ValueError(f"agent inputs repeat: {list(self.features)}")
-        if self.stack < 1:
-            raise ValueError(f"stack must be >= 1, got {self.stack}")
-        within("stack", self.stack, 1, 1000)
-
-
-@dataclass(frozen=True)
-class TrainEnvConfig:
-    """The training environment and reward (the paper: the one fitted forest, deterministic,
-    the Gaussian BIS reward with sigma 20, the simulator's action levels).
-
-    The evaluation always scores with the paper's reward on the simulator's doses in mL, so
-    these options change what the agents learn from, never what they are judged on.
-    """
-
-    source: str = "model"
-    """Online episodes run in: ``"model"`` (the fitted patient model, the paper),
-    ``"physiology"`` (the physiology engine on virtual patients drawn from the population
-    priors, with surgical stimulation and monitor noise, never a test case's true patient:
-    domain randomization, :mod:`vdmadrl.sim.randomized`) or ``"mixed"`` (each round in one
-    or the other). Offline runs ignore it: their data are the record."""
-    physiology_fraction: float = 0.5
-    """``"mixed"``: the probability that a round of episodes runs in the physiology engine."""
-    ensemble: int = 1
-    """Patient models the env draws one from per episode (1: the simulator's own model; more
-    need a simulator fitted with at least that many members)."""
-    mopo_lambda: float = 0.0
-    """MOPO (Yu et al. 2020): reward minus ``mopo_lambda`` times the ensemble's disagreement
-    on the next BIS (its SD across members, in BIS points / 50); needs ``ensemble >= 2``."""
-    morel_threshold: float | None = None
-    """MOReL (Kidambi et al. 2020): halt an episode (a termination) where the ensemble's
-    disagreement on BIS passes this many BIS points; None: never."""
-    morel_penalty: float = 0.0
-    """Reward of the halting step (MOReL's absorbing penalty, as a reward, e.g. -10)."""
-    residual_noise: bool = False
-    """A stochastic one-step model: add to each prediction a residual drawn from the model's
-    own training residuals, per signal."""
-    reward_sigma: float = 20.0
-    """Sigma of the Gaussian BIS reward the agents learn from (the paper: 20)."""
-    action_change_penalty: float = 0.0
-    """Reward minus this times the number of level changes of the step (summed over agents,
-    in levels)."""
-    n_levels: int | None = None
-    """Action levels per drug for this run (None: the simulator's)."""
-    levels_per_kg: bool = False
-    """Levels in mL per kg of body weight (fitted on the recorded per-kg doses) instead of mL."""
-
-    def __post_init__(self) -> None:
-        if self.source not in ENV_SOURCES:
-            raise ValueError(f"source must be one of {ENV_SOURCES}, got {self.source!r}")
-        if not 0.0 <= self.physiology_fraction <= 1.0:
-            raise ValueError(f"physiology_fraction must be in [0, 1], got {self.physiology_fraction}")
-        if self.ensemble < 1:
-            raise ValueError(f"ensemble must be >= 1, got {self.ensemble}")
-        if self.mopo_lambda < 0:
-            raise ValueError(f"mopo_lambda must be >= 0, got {self.mopo_lambda}")
-        if (self.mopo_lambda > 0 or self.morel_threshold is not None) and self.ensemble < 2:
-            raise ValueError("mopo_lambda and morel_threshold need an ensemble (ensemble >= 2)")
-        if self.source != "model" and (self.mopo_lambda > 0 or self.morel_threshold is not None):
-            raise ValueError("mopo_lambda and morel_threshold need source='model' (the "
-                             "physiology engine has no ensemble to disagree)")
-        if self.source == "physiology" and (self.ensemble > 1 or self.residual_noise):
-            raise ValueError("ensemble and residual_noise change the learned model; with "
-                             "source='physiology' there is none")
-        if self.morel_threshold is not None and not self.morel_threshold > 0:
-            raise ValueError(f"morel_threshold must be > 0 or None, got {self.morel_threshold}")
-        _positive("reward_sigma", self.reward_sigma)
-        if self.action_change_penalty < 0:
-            raise ValueError(f"action_change_penalty must be >= 0, got {self.action_change_penalty}")
-        if self.n_levels is not None and self.n_levels < 2:
-            raise ValueError(f"n_levels must be >= 2 or None, got {self.n_levels}")
-        within("ensemble", self.ensemble, 1, MAX_ENSEMBLE)
-        if self.n_levels is not None:
-            within("n_levels", self.n_levels, 2, MAX_LEVELS)
-
 
 
 @dataclass(frozen=True)

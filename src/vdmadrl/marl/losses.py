@@ -10,6 +10,7 @@ from __future__ import annotations
 import itertools
 import math
 
+import numpy as np
 import torch
 
 __all__ = [
@@ -18,6 +19,8 @@ __all__ = [
     "cw_qmix_weights",
     "joint_actions",
     "joint_cql_penalty",
+    "joint_index",
+    "joint_levels",
     "masked_mean",
     "masked_q",
     "ow_qmix_weights",
@@ -161,6 +164,39 @@ def joint_actions(n_agents: int, n_actions: int, *, max_joint: int = 4096) -> to
         )
     return torch.tensor(list(itertools.product(range(n_actions), repeat=n_agents)),
                         dtype=torch.int64).reshape(j, n_agents)
+
+
+def joint_index(actions: np.ndarray, n_levels: int) -> np.ndarray:
+    """Row-major joint index of per-agent levels: ``(N, n) -> (N,)``, agent 0 slowest
+    (``a0 * K + a1`` for two agents), the order of :func:`joint_actions`.
+
+    Example:
+        >>> joint_index(np.array([[0, 0], [0, 4], [1, 0], [4, 4]]), 5).tolist()
+        [0, 4, 5, 24]
+    """
+    a = np.asarray(actions, dtype=np.int64)
+    if a.ndim != 2:
+        raise ValueError(f"actions must be (N, n_agents), got shape {a.shape}")
+    if a.size and (a.min() < 0 or a.max() >= n_levels):
+        raise ValueError(f"levels must be in [0, {n_levels - 1}], got {a.min()}..{a.max()}")
+    return np.ravel_multi_index(tuple(a.T), (n_levels,) * a.shape[1]).astype(np.int64)
+
+
+def joint_levels(index: np.ndarray, n_levels: int, n_agents: int = 2) -> np.ndarray:
+    """Per-agent levels of joint indices, the inverse of :func:`joint_index`:
+    ``(M,) -> (M, n_agents)`` int64.
+
+    Example:
+        >>> joint_levels(np.array([0, 4, 5, 24]), 5).tolist()
+        [[0, 0], [0, 4], [1, 0], [4, 4]]
+    """
+    idx = np.asarray(index, dtype=np.int64)
+    if idx.ndim != 1:
+        raise ValueError(f"index must be (M,), got shape {idx.shape}")
+    if idx.size and (idx.min() < 0 or idx.max() >= n_levels**n_agents):
+        raise ValueError(f"joint indices must be in [0, {n_levels**n_agents - 1}], got "
+                         f"{idx.min()}..{idx.max()}")
+    return np.stack(np.unravel_index(idx, (n_levels,) * n_agents), axis=1).astype(np.int64)
 
 
 def joint_cql_penalty(q_all: torch.Tensor, q_data: torch.Tensor, *,

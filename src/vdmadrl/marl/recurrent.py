@@ -49,6 +49,7 @@ from vdmadrl.marl.core import StackedLearner
 from vdmadrl.marl.learner import Learner, LearnerBase, LearnerNets, mixing_loss
 from vdmadrl.marl.networks import GroupedLinear, one_hot_actions
 from vdmadrl.marl.sequences import SequenceBatch, SequenceBuffer, SequenceSet
+from vdmadrl.registry import Entry, Registry
 
 __all__ = [
     "AGENTS",
@@ -378,15 +379,16 @@ class RecurrentLearner(LearnerBase):
 
 
 # ---------------------------------------------------------------------- selection by config.agent
-AGENTS: dict[str, type] = {"mlp": Learner, "gru": RecurrentLearner}
+AGENTS = Registry("agent", [
+    Entry("mlp", "vdmadrl.marl.learner:Learner", "feed-forward"),
+    Entry("gru", "vdmadrl.marl.recurrent:RecurrentLearner", "recurrent (GRU)"),
+])
 """``LearnerConfig.agent`` -> learner class."""
 
 
 def learner_class(agent: str) -> type:
     """The learner class of an agent type (``"mlp"``: :class:`Learner`)."""
-    if agent not in AGENTS:
-        raise ValueError(f"unknown agent {agent!r}; known: {sorted(AGENTS)}")
-    return AGENTS[agent]
+    return AGENTS.load(agent)
 
 
 def make_learner(*, n_agents: int, n_actions: int, state_dim: int, config: LearnerConfig,

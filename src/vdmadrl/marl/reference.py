@@ -3,7 +3,7 @@
 The multi-agent learners decompose Q_tot over two agents; the reference does not: one
 d3rlpy Q network scores all ``K**2`` (propofol, remifentanil) level pairs as one discrete
 action (row-major, propofol slowest, the order of
-:func:`vdmadrl.marl.losses.joint_actions` and :func:`vdmadrl.eval.ope.logged.joint_index`).
+:func:`vdmadrl.marl.losses.joint_actions` and :func:`~vdmadrl.marl.losses.joint_index`).
 It learns from the same offline transitions, with the same inputs as the agents: the
 encoded state plus a one-hot of each drug's previous level (all zeros before the first),
 so a difference between the two is the decomposition and the implementation, not the data.
@@ -25,8 +25,9 @@ optimiser state dicts, read back with the project's :func:`~vdmadrl.io.load_torc
 ``load_model`` is never called, as it leaves ``weights_only`` to torch's default and the
 environment; d3rlpy's pickled ``.d3`` format is not used), ``metrics.csv`` (one row per ``log_every`` steps: d3rlpy's mean
 losses) and ``inputs.json`` (data and simulator, as for every training run). The
-evaluation loads it as a :class:`ReferencePolicy` (:func:`run_policy` picks the class from
-the folder), labelled mixer ``"d3rlpy_<algo>"``, mode ``"offline"``.
+evaluation loads it as a :class:`vdmadrl.eval.policies.ReferencePolicy`
+(:func:`vdmadrl.eval.policies.load_policy` picks the class from the folder), labelled mixer
+``"d3rlpy_<algo>"``, mode ``"offline"``.
 
 Randomness: d3rlpy draws from the global ``random``, ``numpy`` and ``torch`` generators
 (``d3rlpy.seed``); :func:`fit_reference` seeds them with the run's seed and puts their
@@ -45,30 +46,32 @@ import random
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
-from vdmadrl.eval.ope.logged import joint_index
 from vdmadrl.io import atomic_path, damaged, load_torch, read_json, write_json, write_text
+from vdmadrl.marl.config import MAX_BATCH, MAX_UPDATES, MAX_WIDTH, within
+from vdmadrl.marl.losses import joint_index
+from vdmadrl.registry import Entry, Registry
 
 __all__ = [
     "ALGOS",
     "ReferenceConfig",
-    "ReferencePolicy",
     "fit_reference",
     "is_reference_run",
-    "joint_index",
-    "joint_levels",
+    "load_fitted",
     "mdp_dataset",
     "reference_observation",
-    "run_policy",
     "train_reference",
 ]
 
-ALGOS: dict[str, str] = {"dqn": "DQNConfig", "double_dqn": "DoubleDQNConfig",
-                         "cql": "DiscreteCQLConfig"}
-"""Algorithm key -> d3rlpy config class."""
+ALGOS = Registry("d3rlpy algorithm", [
+    Entry("dqn", "d3rlpy.algos:DQNConfig", "DQN"),
+    Entry("double_dqn", "d3rlpy.algos:DoubleDQNConfig", "Double DQN"),
+    Entry("cql", "d3rlpy.algos:DiscreteCQLConfig", "discrete CQL"),
+])
+"""Algorithm key -> d3rlpy config class (imported on first use, after :func:`_d3rlpy`)."""
 
 KIND = "d3rlpy_reference"
 """``config.json``'s ``kind`` of a reference run."""
@@ -119,8 +122,6 @@ class ReferenceConfig:
             raise ValueError(f"cql_alpha must be >= 0, got {self.cql_alpha}")
         if any(h < 1 for h in self.hidden) or not self.hidden:
             raise ValueError(f"hidden must be widths >= 1, got {self.hidden}")
-        from vdmadrl.marl.config import MAX_BATCH, MAX_UPDATES, MAX_WIDTH, within
-
         for h in self.hidden:
             within("hidden widths", h, 1, MAX_WIDTH)
         for name, hi in (("n_steps", MAX_UPDATES), ("batch_size", MAX_BATCH),
@@ -138,23 +139,6 @@ class ReferenceConfig:
 # ---------------------------------------------------------------------------------------------
 # joint actions and observations
 # ---------------------------------------------------------------------------------------------
-
-
-def joint_levels(index: np.ndarray, n_levels: int, n_agents: int = 2) -> np.ndarray:
-    """Per-agent levels of joint indices, the inverse of :func:`joint_index`:
-    ``(M,) -> (M, n_agents)`` int64.
-
-    Example:
-        >>> joint_levels(np.array([0, 4, 5, 24]), 5).tolist()
-        [[0, 0], [0, 4], [1, 0], [4, 4]]
-    """
-    idx = np.asarray(index, dtype=np.int64)
-    if idx.ndim != 1:
-        raise ValueError(f"index must be (M,), got shape {idx.shape}")
-    if idx.size and (idx.min() < 0 or idx.max() >= n_levels**n_agents):
-        raise ValueError(f"joint indices must be in [0, {n_levels**n_agents - 1}], got "
-                         f"{idx.min()}..{idx.max()}")
-    return np.stack(np.unravel_index(idx, (n_levels,) * n_agents), axis=1).astype(np.int64)
 
 
 def reference_observation(state: np.ndarray, last_actions: np.ndarray, n_levels: int) -> np.ndarray:
@@ -264,7 +248,7 @@ def _seeded(seed: int) -> Iterator[None]:
 
 
 def _algo_config(config: ReferenceConfig) -> Any:
-    d3rlpy = _d3rlpy()
+    _d3rlpy()
     from d3rlpy.models.encoders import VectorEncoderFactory
     from d3rlpy.optimizers import AdamFactory
 
@@ -276,7 +260,7 @@ def _algo_config(config: ReferenceConfig) -> Any:
     }
     if config.algo == "cql":
         kwargs["alpha"] = config.cql_alpha
-    return getattr(d3rlpy.algos, ALGOS[config.algo])(**kwargs)
+    return ALGOS.load(config.algo)(**kwargs)
 
 
 def fit_reference(transitions: Any, n_levels: int, config: ReferenceConfig, *, seed: int,
@@ -319,13 +303,15 @@ def _save(algo: Any, out: Path) -> None:
         algo.save_model(str(tmp))
 
 
-def _load(run_dir: Path) -> Any:
-    """The fitted algorithm of a run folder; a damaged file is a ValueError naming it."""
+def load_fitted(run_dir: str | Path) -> Any:
+    """The fitted d3rlpy algorithm of a reference run folder (:func:`train_reference`); a
+    damaged file is a ValueError naming it."""
     import pickle
 
     _d3rlpy()
     from d3rlpy.base import LearnableConfigWithShape
 
+    run_dir = Path(run_dir)
     bad = (KeyError, TypeError, ValueError, RuntimeError, EOFError, pickle.UnpicklingError)
     try:
         shaped = LearnableConfigWithShape.deserialize((run_dir / D3RLPY_FILE).read_text())
@@ -349,49 +335,30 @@ def _load(run_dir: Path) -> Any:
     return algo
 
 
-def train_reference(data: str | Path, sim_dir: str | Path, out: str | Path, *,
-                    algo: Literal["dqn", "double_dqn", "cql"] | str = "cql", seed: int = 0,
-                    n_steps: int | None = None, config: ReferenceConfig | None = None,
-                    progress: Callable[[int, int, dict], None] | None = None) -> Path:
-    """`vdmadrl train-reference`: one d3rlpy learner on a dataset's training transitions.
-
-    The transitions are the offline mode's (:func:`vdmadrl.sim.training.training_transitions`
-    with the paper's defaults: the simulator's levels, state encoding and reward), so the
-    reference and ``vdmadrl train --mode offline`` learn from the same numbers.
+def train_reference(transitions: Any, n_levels: int, out: str | Path, config: ReferenceConfig,
+                    *, seed: int, progress: Callable[[int, int, dict], None] | None = None
+                    ) -> Path:
+    """One d3rlpy learner on ``transitions``, into the run folder ``out``: ``config.json``,
+    ``metrics.csv``, ``d3rlpy.json`` and ``model.pt`` (the module docstring). The command
+    that loads the data and writes ``inputs.json`` is :func:`vdmadrl.commands.train_reference`.
 
     Args:
-        data: the dataset (Parquet).
-        sim_dir: a simulator folder from `vdmadrl sim fit`.
+        transitions: a :class:`~vdmadrl.marl.buffer.TransitionSet`.
+        n_levels: K.
         out: the run folder (created; an earlier run there is refused).
-        algo, n_steps: replace those of ``config``.
+        config: the run's settings.
         seed: the run's seed.
-        config: the other settings (default :class:`ReferenceConfig`).
         progress: ``progress(steps_done, n_steps, mean_losses)`` every ``log_every`` steps.
     Returns:
         ``out``.
     """
-    import torch
-
-    from vdmadrl.data.dataset import load_dataset
-    from vdmadrl.marl.buffer import TransitionSet
-    from vdmadrl.marl.config import TrainConfig
-    from vdmadrl.sim.simulator import load_simulator
-    from vdmadrl.sim.training import run_levels, training_transitions
-
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
-    base = config or ReferenceConfig()
-    cfg = dataclasses.replace(base, algo=algo, **({} if n_steps is None else {"n_steps": n_steps}))
     out = Path(out)
     if (out / MODEL_FILE).exists() or (out / METRICS_FILE).exists():
         raise ValueError(f"{out} already holds a run; choose another out")
     out.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(1)
-    train = load_dataset(data, split="train")
-    sim = load_simulator(sim_dir)
-    run_cfg = TrainConfig(mode="offline", seed=seed)
-    ts = TransitionSet.from_transitions(training_transitions(sim, train, run_cfg))
-    n_levels = run_levels(sim, train, run_cfg).n_levels
+    ts, cfg = transitions, config
     write_json(out / CONFIG_FILE, {
         "kind": KIND, "mode": "offline", "seed": seed, "mixer": f"d3rlpy_{cfg.algo}",
         "n_levels": n_levels, "n_agents": ts.n_agents, "state_dim": ts.state_dim,
@@ -414,13 +381,7 @@ def train_reference(data: str | Path, sim_dir: str | Path, out: str | Path, *,
 
         fitted = fit_reference(ts, n_levels, cfg, seed=seed, on_epoch=on_epoch)
     _save(fitted, out)
-    write_json(out / "inputs.json", {"data": str(data), "sim": str(sim_dir), "replicate": seed})
     return out
-
-
-# ---------------------------------------------------------------------------------------------
-# evaluation
-# ---------------------------------------------------------------------------------------------
 
 
 def is_reference_run(run_dir: str | Path) -> bool:
@@ -430,87 +391,3 @@ def is_reference_run(run_dir: str | Path) -> bool:
         return False
     cfg = read_json(path, what="run config")
     return isinstance(cfg, dict) and cfg.get("kind") == KIND
-
-
-class ReferencePolicy:
-    """A fitted reference as an evaluation :class:`~vdmadrl.eval.policies.Policy`: the greedy
-    joint action of the d3rlpy Q network, split into the two drugs' levels (``"levels"``).
-
-    Args:
-        algo: a fitted d3rlpy discrete Q-learning algorithm (``predict(obs) -> (B,)``).
-        n_levels: K.
-        meta: its labels.
-
-    It also has :meth:`greedy_actions` (torch in and out, like
-    :meth:`~vdmadrl.marl.learner.Learner.greedy_actions`), which is what the off-policy
-    estimates call.
-    """
-
-    output: Literal["levels", "ml"] = "levels"
-
-    def __init__(self, algo: Any, n_levels: int, meta: Any) -> None:
-        self.algo = algo
-        self.n_levels = int(n_levels)
-        self.meta = meta
-
-    @classmethod
-    def from_run(cls, run_dir: str | Path, *, name: str | None = None) -> ReferencePolicy:
-        """Load a :func:`train_reference` folder, labelled ``"d3rlpy_<algo>/offline/seed<s>"``
-        (the seed: the replicate of ``inputs.json`` when there is one; ``"<variant>:"``
-        before it for a run of an ablation variant)."""
-        from vdmadrl.eval.policies import PolicyMeta
-
-        run_dir = Path(run_dir)
-        for f in (CONFIG_FILE, D3RLPY_FILE, MODEL_FILE):
-            if not (run_dir / f).exists():
-                raise FileNotFoundError(f"{run_dir / f} does not exist; is {run_dir} a finished "
-                                        "reference run?")
-        if not is_reference_run(run_dir):
-            raise ValueError(f"{run_dir / CONFIG_FILE} is not a reference run's (kind {KIND!r})")
-        cfg = read_json(run_dir / CONFIG_FILE, what="run config",
-                        required=("seed", "mixer", "n_levels"))
-        seed = int(cfg["seed"])
-        inputs = run_dir / "inputs.json"
-        variant = ""
-        if inputs.exists():
-            info = read_json(inputs, what="training-run file", required=())
-            seed = int(info.get("replicate", seed))
-            variant = str(info.get("variant", ""))
-        mixer = cfg["mixer"]
-        label = f"{mixer}/offline/seed{seed}"
-        meta = PolicyMeta(name or (f"{variant}:{label}" if variant else label), mixer=mixer,
-                          mode="offline", seed=seed)
-        return cls(_load(run_dir), int(cfg["n_levels"]), meta)
-
-    def joint_greedy(self, state: np.ndarray, last_actions: np.ndarray) -> np.ndarray:
-        """Greedy joint indices ``(B, S), (B, N) -> (B,)``."""
-        obs = reference_observation(state, last_actions, self.n_levels)
-        return np.asarray(self.algo.predict(obs), dtype=np.int64).reshape(-1)
-
-    def greedy_levels(self, state: np.ndarray, last_actions: np.ndarray) -> np.ndarray:
-        """Greedy levels ``(B, S), (B, N) -> (B, N)`` int64."""
-        n_agents = np.asarray(last_actions).shape[1]
-        return joint_levels(self.joint_greedy(state, last_actions), self.n_levels, n_agents)
-
-    def greedy_actions(self, state: Any, last_actions: Any) -> Any:
-        """:meth:`greedy_levels` on torch tensors (the Learner's signature)."""
-        import torch
-
-        a = self.greedy_levels(state.detach().cpu().numpy(), last_actions.detach().cpu().numpy())
-        return torch.from_numpy(a)
-
-    def reset(self, obs: Any) -> None:
-        pass
-
-    def act(self, obs: Any) -> np.ndarray:
-        return self.greedy_levels(obs.state, obs.last_actions)
-
-
-def run_policy(run_dir: str | Path) -> Any:
-    """The evaluation policy of a training folder: a :class:`ReferencePolicy` for a reference
-    run, else :meth:`vdmadrl.eval.policies.GreedyAgentPolicy.from_run`."""
-    if is_reference_run(run_dir):
-        return ReferencePolicy.from_run(run_dir)
-    from vdmadrl.eval.policies import GreedyAgentPolicy
-
-    return GreedyAgentPolicy.from_run(run_dir)

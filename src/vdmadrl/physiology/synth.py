@@ -56,6 +56,7 @@ import numpy as np
 import pandas as pd
 
 from vdmadrl.data.dataset import DEPARTMENTS
+from vdmadrl.data.vitaldb import PARTIAL_MARK, check_complete
 from vdmadrl.data.vitalfile import VITALDB_DTSTART
 from vdmadrl.io import atomic_path, write_json, write_text
 from vdmadrl.physiology.batches import (
@@ -393,10 +394,6 @@ def _write_case_tables(out: Path, results: list[dict[str, Any]]) -> None:
 
 _GENERATOR = "vdmadrl.physiology.synth"
 _OUTPUT_FILES = ("cases.csv", "trks.csv", "true_patients.parquet", "synth.json", "case_stats.csv")
-PARTIAL_MARK = ".synth-partial.json"
-"""In a cohort folder while :func:`synthesize` writes it (removed when the cohort is whole)."""
-
-
 def _ours(out: Path) -> bool:
     """Whether ``out`` holds a cohort of this module, whole (its ``synth.json`` says so) or
     stopped while it was written (the mark :data:`PARTIAL_MARK` is there)."""
@@ -433,20 +430,6 @@ def _prepare_folder(out: Path, overwrite: bool) -> None:
         log.info("replacing the %d cohort files in %s", len(old), out)
     for p in old:
         p.unlink()
-
-
-def check_complete(folder: str | os.PathLike[str]) -> None:
-    """Refuse a cohort folder that :func:`synthesize` did not finish writing.
-
-    Raises:
-        ValueError: ``folder`` holds the mark of a cohort being written (or stopped while
-            it was: killed, a full disk); the message says to rerun the command that wrote it.
-    """
-    mark = Path(folder) / PARTIAL_MARK
-    if mark.exists():
-        raise ValueError(f"{folder} holds a synthetic cohort that was not finished ({mark.name} "
-                         "is there: its run was stopped or is still running); rerun the command "
-                         "that wrote it (`vdmadrl data synth` or `vdmadrl reproduce`) to redo it")
 
 
 _ATTRIBUTION = (

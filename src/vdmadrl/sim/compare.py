@@ -1,10 +1,10 @@
 """Fit and compare the patient models: the paper's Tables I/II and Figs. 5-7.
 
-:func:`compare_models` fits every model on the training split and evaluates it on the test
-split (cases never seen in training), in four steps: :func:`fit_and_predict`,
-:func:`score_predictions` (pure: predictions in, tables out), :func:`write_tables` (the CSVs,
-and ``tables.md`` through the report's renderer, :func:`vdmadrl.eval.report.render_markdown`)
-and :func:`draw_figures` (drawn by :mod:`vdmadrl.eval.figures`). Predictions are
+:func:`compare` fits every model on the training split and evaluates it on the test split
+(cases never seen in training), in two steps: :func:`fit_and_predict` and
+:func:`score_predictions` (pure: predictions in, tables out). The comparison's files (its
+CSVs, ``tables.md`` and Figs. 5-7) are written by :mod:`vdmadrl.eval.model_report`, whose
+:func:`~vdmadrl.eval.model_report.compare_models` is `vdmadrl sim compare`. Predictions are
 
 * **one-step** predictions: each test row's next 9 signals given the recorded history up to
   it (:meth:`~vdmadrl.sim.base.PatientModel.predict_runs`; PK/PD and the sequence models use
@@ -27,15 +27,6 @@ of that average; ``n_cases`` counts the rest). RMSE is given
 do not pool) and the mean R^2 over the predicted features. PK/PD predicts BIS, CP and CE only;
 its total covers those. The pooled R^2 over all test rows is reported too (it is what
 ``sklearn.metrics.r2_score`` gives on the stacked test set).
-
-Files written to ``out_dir``: ``metrics_per_case.csv`` (model, caseid, feature, rmse,
-rmse_scaled, r2, mode), ``table_rmse.csv``, ``table_rmse_scaled.csv``, ``table_r2.csv``,
-``table_r2_pooled.csv``, ``table_rmse_open_loop.csv``, ``winners.csv``, ``fit_times.csv``,
-``tables.md`` (Markdown; the best model per feature marked "(best)"), ``fig5_feature_importance.png``
-(cumulative importance for RF, GBR, XGB), ``fig6_one_step.png`` and ``fig7_open_loop.png``
-(predictions vs ground truth, averaged over test cases by time since the case start),
-``trajectories.csv`` (the averaged curves behind Figs. 6-7) and ``compare.json`` (the
-configuration).
 """
 
 from __future__ import annotations
@@ -45,15 +36,13 @@ import json
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from vdmadrl.eval.model_tables import column_contenders, column_winners, patient_model_tables
-from vdmadrl.eval.report import Report, render_markdown
 from vdmadrl.signals import NEXT_STATE
 from vdmadrl.sim.base import PatientModel
 from vdmadrl.sim.features import NEXT_STATE_IN_STATE, VOL_IN_STATE, FeatureSet, Pairs, make_pairs
@@ -62,18 +51,18 @@ from vdmadrl.sim.spaces import fit_action_levels, fit_state_encoder
 
 __all__ = [
     "CompareResult",
+    "Comparison",
     "Predictions",
     "authors_scale",
+    "column_contenders",
     "column_winners",
-    "compare_models",
-    "draw_figures",
+    "compare",
+    "complete_rows",
     "fit_and_predict",
     "fit_model",
     "open_loop",
     "per_case_metrics",
     "score_predictions",
-    "tables_report",
-    "write_tables",
 ]
 
 log = logging.getLogger(__name__)
@@ -297,7 +286,7 @@ def model_nan_mask(model: PatientModel) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class CompareResult:
-    """Everything :func:`compare_models` computed (also written to ``out_dir``):
+    """Everything :func:`compare` computed (:mod:`vdmadrl.eval.model_report` writes it):
     :func:`score_predictions`' tables, plus the files written (``paths``)."""
 
     tables: dict[str, pd.DataFrame]
@@ -424,36 +413,50 @@ def score_predictions(test: Pairs, predictions: Predictions, scale: float) -> Co
                          fit_times=predictions.fit_times, trajectories=traj)
 
 
-def compare_models(
+@dataclass(frozen=True)
+class Comparison:
+    """What :func:`compare` found, with what its report needs
+    (:func:`vdmadrl.eval.model_report.write_comparison`)."""
+
+    result: CompareResult
+    importances: dict[str, np.ndarray]
+    """Feature importances of the models that have them (RF, GBR, XGB), by model."""
+    inputs: tuple[str, ...]
+    """The models' input names, in the importances' order."""
+    scale: tuple[float, float]
+    """The authors' (min, max) over the training split's inputs (:func:`authors_scale`)."""
+    n_train_rows: int
+    n_test_cases: int
+    config: dict[str, Any]
+    """The comparison's settings and sizes (``compare.json``)."""
+
+
+def compare(
     df: pd.DataFrame,
-    out_dir: str | Path,
     *,
     models: tuple[str, ...] | list[str] = MODEL_NAMES,
     params: dict[str, dict[str, Any]] | None = None,
     feature_set: str = "dose",
     horizon: int | None = None,
     seed: int = 0,
-    save_models: bool = False,
+    save_dir: str | Path | None = None,
     progress: Callable[[int, int], None] | None = None,
-) -> CompareResult:
-    """Fit ``models`` on the training split and compare them on the test split.
-
-    :func:`fit_and_predict`, :func:`score_predictions`, then :func:`write_tables` and
-    :func:`draw_figures` into ``out_dir``, and ``compare.json`` (the configuration).
+) -> Comparison:
+    """Fit ``models`` on the training split and score them on the test split:
+    :func:`fit_and_predict`, then :func:`score_predictions`. Writes nothing but the fitted
+    models (with ``save_dir``); `sim compare`'s files are
+    :func:`vdmadrl.eval.model_report.compare_models`'.
 
     Args:
         df: the dataset (:mod:`vdmadrl.data.dataset` schema, with a train/test split).
-        out_dir: where the tables and figures go (created).
         models: registry keys, in table order.
         params: per-model hyperparameters, e.g. ``{"rf": {"n_estimators": 50}}``.
         feature_set: ``"dose"`` or ``"cumulative"``.
         horizon: open-loop steps from each test case's start (None: whole cases).
         seed: every model's ``random_state``.
-        save_models: also save each fitted model under ``out_dir/models/NAME``.
+        save_dir: also save each fitted model under ``save_dir/NAME``.
         progress: ``progress(models fitted, len(models))`` (:func:`fit_and_predict`).
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     params = params or {}
     unknown = sorted(set(params) - set(models))
     if unknown:
@@ -465,106 +468,44 @@ def compare_models(
     log.info("compare: %d train / %d test pairs; authors' scale [%.3g, %.3g]", len(train),
              len(test), lo, hi)
     preds = fit_and_predict(train, test, models, params=params, feature_set=fs, horizon=horizon,
-                            seed=seed, save_dir=out / "models" if save_models else None,
-                            progress=progress)
+                            seed=seed, save_dir=save_dir, progress=progress)
     result = score_predictions(test, preds, hi - lo)
     n_test_cases = len(np.unique(test.caseid))
-    paths = write_tables(result, out, scale=(lo, hi), n_train_rows=len(train),
-                         n_test_cases=n_test_cases)
     config = {"models": list(models), "params": params, "feature_set": fs.to_dict(),
               "horizon": horizon, "seed": seed, "authors_scale": [lo, hi],
               "n_train_pairs": len(train), "n_test_pairs": len(test),
               "n_train_cases": len(np.unique(train.caseid)), "n_test_cases": n_test_cases}
-    (out / "compare.json").write_text(json.dumps(config, indent=1, default=str))
-    paths |= draw_figures(result, out, importances=preds.importances, input_names=fs.inputs)
-    return replace(result, paths=paths)
+    return Comparison(result, preds.importances, tuple(fs.inputs), (lo, hi), len(train),
+                      n_test_cases, config)
 
 
 # ---------------------------------------------------------------------------------------------
-# writing: the CSVs and tables.md (through the report's renderer)
+# the winners' rule (the report's tables mark them)
 # ---------------------------------------------------------------------------------------------
 
 
-def write_tables(result: CompareResult, out_dir: str | Path, *, scale: tuple[float, float],
-                 n_train_rows: int, n_test_cases: int) -> dict[str, Path]:
-    """Write the comparison's CSVs and ``tables.md`` into ``out_dir``.
-
-    Args:
-        result: :func:`score_predictions`' result.
-        scale: the authors' (min, max); ``n_train_rows``: training pairs (a model fitted on
-            fewer, a subsample, gets a note); ``n_test_cases``: for the intro.
-
-    Returns:
-        ``{"rmse": table_rmse.csv, ..., "markdown": tables.md}``.
-    """
-    out = Path(out_dir)
-    paths: dict[str, Path] = {}
-    for key in ("rmse", "rmse_scaled", "r2", "r2_pooled", "rmse_open_loop", "n_cases_r2"):
-        paths[key] = out / f"table_{key}.csv"
-        result.tables[key].to_csv(paths[key], index_label="model")
-    result.per_case.drop(columns=["sse_scaled"]).to_csv(out / "metrics_per_case.csv", index=False)
-    result.winners.to_csv(out / "winners.csv", index=False)
-    result.fit_times.to_csv(out / "fit_times.csv", index=False)
-    result.trajectories.to_csv(out / "trajectories.csv", index=False)
-    notes = []
-    for r in result.fit_times.itertuples():
-        if pd.notna(getattr(r, "best_epoch", None)):  # early stopping on held-out cases
-            most = json.loads(r.params).get("epochs") if isinstance(r.params, str) else None
-            ran = (f"stopped after {int(r.epochs_run)} of {most} epochs"
-                   if most and int(r.epochs_run) < int(most) else
-                   f"ran all {int(r.epochs_run)} epochs (early stopping did not trigger)")
-            notes.append(f"{r.model} was fitted on {r.n_train_rows:,} of the {n_train_rows:,} "
-                         f"training rows, the rest (whole training cases) held out for early "
-                         f"stopping: it {ran} and kept the weights of epoch "
-                         f"{int(r.best_epoch)} (the best validation MSE).")
-            continue
-        if r.n_train_rows < n_train_rows:
-            notes.append(f"{r.model} was fitted on a random subsample of {r.n_train_rows:,} of "
-                         f"the {n_train_rows:,} training rows.")
-        if pd.notna(getattr(r, "epochs_run", None)):
-            notes.append(f"{r.model} was trained for a fixed {int(r.epochs_run)} epochs.")
-    report = tables_report(result.tables, result.winners, n_test_cases=n_test_cases,
-                           scale=scale, notes=notes)
-    paths["markdown"] = out / "tables.md"
-    paths["markdown"].write_text(render_markdown(report, out), encoding="utf-8")
-    return paths
+def complete_rows(table: pd.DataFrame) -> pd.Index:
+    """Models (rows) with a value for every feature column: their ``"total"`` is comparable."""
+    feats = [c for c in table.columns if c != "total"]
+    return table.index[table[feats].notna().all(axis=1)]
 
 
-def tables_report(tables: dict[str, pd.DataFrame], winners: pd.DataFrame, *,
-                  n_test_cases: int, scale: tuple[float, float],
-                  notes: list[str] | None = None) -> Report:
-    """The comparison as a :class:`~vdmadrl.eval.report.Report` (``tables.md``): an intro
-    (test cases, the authors' scale, ``notes``) and
-    :func:`~vdmadrl.eval.model_tables.patient_model_tables`."""
-    lo, hi = scale
-    intro = "\n\n".join([
-        f"One-step predictions on the test split ({n_test_cases} cases), metrics per case "
-        "averaged over cases. The authors' scale divides by one global range over all input "
-        f"columns of the training split ([{lo:.4g}, {hi:.4g}]). PK/PD predicts BIS, CP and CE "
-        "only; its total covers those features and is marked (partial).", *(notes or [])])
-    return Report("Patient-model comparison", intro=intro,
-                  tables=patient_model_tables(tables, winners))
+def column_contenders(table: pd.DataFrame, column: str) -> pd.Series:
+    """The values competing in ``column``: the models with one; the ``"total"`` is
+    contested only by the models that predict every feature (:func:`complete_rows`)."""
+    col = table[column].dropna()
+    return col[col.index.isin(complete_rows(table))] if column == "total" else col
 
 
-# ---------------------------------------------------------------------------------------------
-# figures (drawn by vdmadrl.eval.figures)
-# ---------------------------------------------------------------------------------------------
-
-
-def draw_figures(result: CompareResult, out_dir: str | Path, *,
-                 importances: dict[str, np.ndarray],
-                 input_names: tuple[str, ...]) -> dict[str, Path]:
-    """Save Figs. 5-7 into ``out_dir``: ``fig5_feature_importance.png`` (RF, GBR, XGB, those
-    with importances), ``fig6_one_step.png``, ``fig7_open_loop.png``. Returns their paths."""
-    from vdmadrl.eval.model_figures import feature_importance_figure, prediction_figure
-
-    out, paths = Path(out_dir), {}
-    imp = {k: v for k, v in importances.items() if k in ("rf", "gbr", "xgb")}
-    if imp:
-        paths["fig5"] = out / "fig5_feature_importance.png"
-        feature_importance_figure(imp, input_names).savefig(paths["fig5"], dpi=120)
-    traj = result.trajectories
-    for key, mode, title in (("fig6", "one_step", "one-step"), ("fig7", "open_loop", "open-loop")):
-        paths[key] = out / f"{key}_{mode}.png"
-        prediction_figure(traj[traj["mode"] == mode], title).savefig(paths[key], dpi=110)
-    return paths
+def column_winners(table: pd.DataFrame, best: str) -> dict[str, str]:
+    """The winning model of each feature column of a comparison table (models x features):
+    ``best`` is "min" (RMSE) or "max" (R^2). A column with fewer than two contenders, or
+    where all tie, has no winner."""
+    if best not in ("min", "max"):
+        raise ValueError(f"best must be 'min' or 'max', got {best!r}")
+    out = {}
+    for feat in table.columns:
+        col = column_contenders(table, feat)
+        if len(col) >= 2 and col.max() != col.min():
+            out[feat] = str(col.idxmin() if best == "min" else col.idxmax())
+    return out

@@ -65,20 +65,54 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from vdmadrl.marl.config import AGENT_INPUTS, InputsConfig
+from vdmadrl.checks import within
 from vdmadrl.signals import STATE, STEP_S
 from vdmadrl.sim.features import STATE_INDEX, _select_split, make_pairs
 from vdmadrl.sim.spaces import StateEncoder, Transitions
 
 __all__ = [
+    "AGENT_INPUTS",
     "BIS_TARGET",
     "INTEGRAL_CLIP",
     "INTEGRAL_TAU_MIN",
     "AgentInputs",
+    "InputsConfig",
     "InputsEnv",
     "logged_observations",
     "with_logged_inputs",
 ]
+
+AGENT_INPUTS: tuple[str, ...] = ("bis_error", "bis_error_integral", "bis_error_slope", "time")
+"""Extra agent inputs (:class:`InputsConfig`): the BIS error ``(BIS - 50) / 50``, its running
+integral, its slope over the last step, and the time since the case's first record."""
+
+
+@dataclasses.dataclass(frozen=True)
+class InputsConfig:
+    """What each agent sees besides the encoded state and its previous action.
+
+    The paper's agents see the current encoded state only (the defaults). The options add
+    memory: :data:`AGENT_INPUTS` features appended to the state, a stack of the last
+    ``stack`` observations, or (``LearnerConfig.agent = "gru"``) a recurrent agent.
+    """
+
+    features: tuple[str, ...] = ()
+    """Any of :data:`AGENT_INPUTS`, appended in this order to the encoded state (definitions
+    and scales: :class:`AgentInputs`)."""
+    stack: int = 1
+    """Observations (state plus features) of the last ``stack`` steps, concatenated (1: the
+    current one only); steps before the case's first record repeat the first."""
+
+    def __post_init__(self) -> None:
+        bad = sorted(set(self.features) - set(AGENT_INPUTS))
+        if bad:
+            raise ValueError(f"unknown agent inputs {bad}; known: {list(AGENT_INPUTS)}")
+        if len(set(self.features)) != len(self.features):
+            raise ValueError(f"agent inputs repeat: {list(self.features)}")
+        if self.stack < 1:
+            raise ValueError(f"stack must be >= 1, got {self.stack}")
+        within("stack", self.stack, 1, 1000)
+
 
 BIS_TARGET: float = 50.0
 """The BIS the error is measured from (the paper's target), BIS points."""

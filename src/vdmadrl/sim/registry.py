@@ -7,35 +7,32 @@ importing this module does not load torch or xgboost.
 
 from __future__ import annotations
 
-import importlib
 from typing import Any
 
+from vdmadrl.registry import Entry, Registry
 from vdmadrl.sim.base import PatientModel
 
-__all__ = ["MODEL_NAMES", "make_model", "model_class"]
+__all__ = ["MODEL_NAMES", "MODEL_REGISTRY", "make_model", "model_class"]
 
-_CLASSES: dict[str, tuple[str, str]] = {
-    "rf": ("vdmadrl.sim.forest", "RandomForestPatientModel"),
-    "gbr": ("vdmadrl.sim.baselines", "GBRPatientModel"),
-    "xgb": ("vdmadrl.sim.baselines", "XGBPatientModel"),
-    "svr": ("vdmadrl.sim.baselines", "SVRPatientModel"),
-    "gru": ("vdmadrl.sim.baselines", "GRUPatientModel"),
-    "transformer": ("vdmadrl.sim.baselines", "TransformerPatientModel"),
-    "gru_trans": ("vdmadrl.sim.baselines", "GRUTransformerPatientModel"),
-    "pkpd": ("vdmadrl.sim.baselines", "PKPDPatientModel"),
-}
+MODEL_REGISTRY = Registry("patient model", [
+    Entry("rf", "vdmadrl.sim.forest:RandomForestPatientModel"),
+    Entry("gbr", "vdmadrl.sim.baselines:GBRPatientModel"),
+    Entry("xgb", "vdmadrl.sim.baselines:XGBPatientModel"),
+    Entry("svr", "vdmadrl.sim.baselines:SVRPatientModel"),
+    Entry("gru", "vdmadrl.sim.baselines:GRUPatientModel"),
+    Entry("transformer", "vdmadrl.sim.baselines:TransformerPatientModel"),
+    Entry("gru_trans", "vdmadrl.sim.baselines:GRUTransformerPatientModel"),
+    Entry("pkpd", "vdmadrl.sim.baselines:PKPDPatientModel"),
+])
+"""Model name -> its :class:`~vdmadrl.sim.base.PatientModel` class (``"module:Class"``)."""
 
-MODEL_NAMES: tuple[str, ...] = tuple(_CLASSES)
+MODEL_NAMES: tuple[str, ...] = MODEL_REGISTRY.keys()
 """All registered model names, the paper's random forest first."""
 
 
 def model_class(name: str) -> type[PatientModel]:
     """The class registered as ``name``."""
-    try:
-        module, cls = _CLASSES[name]
-    except KeyError:
-        raise ValueError(f"unknown patient model {name!r}; known: {', '.join(MODEL_NAMES)}") from None
-    return getattr(importlib.import_module(module), cls)
+    return MODEL_REGISTRY.load(name)
 
 
 def make_model(name: str, **params: Any) -> PatientModel:

@@ -16,8 +16,9 @@ share the learned patient model's errors:
   :func:`on_own_observations`: a run trained with extra agent inputs
   (:mod:`vdmadrl.sim.inputs`) acting on its own observations of the logged rows.
 
-Modules: :mod:`~vdmadrl.eval.ope.logged` (the data check, the target-policy adapter,
-:func:`joint_index`), :mod:`~vdmadrl.eval.ope.fitted_q` (FQE),
+Modules: :mod:`~vdmadrl.eval.ope.logged` (the data check, the target-policy adapter; the joint
+levels are numbered by :func:`vdmadrl.marl.losses.joint_index`, handed on here),
+:mod:`~vdmadrl.eval.ope.fitted_q` (FQE),
 :mod:`~vdmadrl.eval.ope.behaviour` (``mu``), :mod:`~vdmadrl.eval.ope.importance` (WIS, ESS);
 :mod:`~vdmadrl.eval.ope.estimates` (every policy of an evaluation on the logged test cases:
 ``ope.csv``); this package re-exports their public names.
@@ -98,9 +99,9 @@ from vdmadrl.eval.ope.logged import (
     Horizon,
     TargetPolicy,
     as_target_policy,
-    joint_index,
     on_own_observations,
 )
+from vdmadrl.marl.losses import joint_index  # the joint levels' numbering, handed on
 
 __all__ = [
     "OPE_COLUMNS",

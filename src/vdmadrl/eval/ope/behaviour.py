@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from vdmadrl.eval.ope.logged import joint_index
+from vdmadrl.marl.losses import joint_index
 
 __all__ = ["BehaviourModel", "fit_behaviour_model"]
 

@@ -41,7 +41,8 @@ import pandas as pd
 from vdmadrl.eval.ope.behaviour import BehaviourModel
 from vdmadrl.eval.ope.fitted_q import fit_tree_partition, fqe
 from vdmadrl.eval.ope.importance import wis
-from vdmadrl.eval.ope.logged import _logged, as_target_policy, joint_index, on_own_observations
+from vdmadrl.eval.ope.logged import _logged, as_target_policy, on_own_observations
+from vdmadrl.marl.losses import joint_index
 
 __all__ = ["BEHAVIOUR_POLICY", "OPE_COLUMNS", "ope_estimates"]
 

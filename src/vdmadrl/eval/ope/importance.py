@@ -9,7 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from vdmadrl.eval.ope.logged import _check_horizon, _discount_sum, _logged, _target, joint_index
+from vdmadrl.eval.ope.logged import _check_horizon, _discount_sum, _logged, _target
+from vdmadrl.marl.losses import joint_index
 
 __all__ = ["WISResult", "effective_sample_size", "wis"]
 

@@ -2,7 +2,7 @@
 
 :func:`_logged` validates logged transitions (rows in (caseid, step) order) and adds their
 case structure; :func:`as_target_policy` makes a trained pair of agents (or a function) a
-:data:`TargetPolicy`; :func:`joint_index` numbers joint levels; the horizon helpers are
+:data:`TargetPolicy` (joint levels are numbered by :func:`vdmadrl.marl.losses.joint_index`); the horizon helpers are
 shared by :mod:`~vdmadrl.eval.ope.fitted_q` and :mod:`~vdmadrl.eval.ope.importance`. See
 :mod:`vdmadrl.eval.ope` for what is estimated.
 """
@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Horizon", "TargetPolicy", "as_target_policy", "joint_index", "on_own_observations"]
+__all__ = ["Horizon", "TargetPolicy", "as_target_policy", "on_own_observations"]
 
 log = logging.getLogger(__name__)
 
@@ -99,22 +99,6 @@ def _logged(tr: Any) -> _Logged:
                    terminated=vec["terminated"].astype(bool), caseid=caseid, step=step,
                    case_of_row=case_of_row, t=t, first_row=first_row,
                    case_horizon=step[last_row] + 1 - step[first_row])
-
-
-def joint_index(actions: np.ndarray, n_levels: int) -> np.ndarray:
-    """Row-major joint index of per-agent levels: ``(N, n) -> (N,)``, agent 0 slowest
-    (``a0 * K + a1`` for two agents), the order of :func:`vdmadrl.marl.losses.joint_actions`.
-
-    Example:
-        >>> joint_index(np.array([[0, 0], [0, 4], [1, 0], [4, 4]]), 5).tolist()
-        [0, 4, 5, 24]
-    """
-    a = np.asarray(actions, dtype=np.int64)
-    if a.ndim != 2:
-        raise ValueError(f"actions must be (N, n_agents), got shape {a.shape}")
-    if a.size and (a.min() < 0 or a.max() >= n_levels):
-        raise ValueError(f"levels must be in [0, {n_levels - 1}], got {a.min()}..{a.max()}")
-    return np.ravel_multi_index(tuple(a.T), (n_levels,) * a.shape[1]).astype(np.int64)
 
 
 def as_target_policy(obj: Any, *, batch_size: int = 65_536) -> TargetPolicy:

@@ -9,7 +9,7 @@ the only place a string becomes a mixer. Adding a mixer is one file here and one
 from __future__ import annotations
 
 import inspect
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from typing import Any
 
 from vdmadrl.marl import registry
@@ -38,23 +38,8 @@ __all__ = [
     "mixer_class",
 ]
 
-class _Registered(Mapping[str, type[Mixer]]):
-    """Registry key -> mixer class, read from :mod:`vdmadrl.marl.registry` at each access."""
-
-    def __getitem__(self, key: str) -> type[Mixer]:
-        if key not in registry.mixer_keys():
-            raise KeyError(key)
-        return registry.mixer_class(key)
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(registry.mixer_keys())
-
-    def __len__(self) -> int:
-        return len(registry.mixer_keys())
-
-
-MIXERS: Mapping[str, type[Mixer]] = _Registered()
-"""Registry key -> mixer class (the DESIGN.md mixer names, plus any registered later)."""
+MIXERS: Mapping[str, type[Mixer]] = registry.MIXER_REGISTRY
+"""Registry key -> mixer class (the paper's seven, plus any registered later)."""
 
 
 def mixer_class(name: str) -> type[Mixer]:
