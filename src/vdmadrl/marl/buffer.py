@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["ReplayBuffer", "TransitionBatch", "TransitionSet"]
+__all__ = ["NStepReplayBuffer", "ReplayBuffer", "TransitionBatch", "TransitionSet",
+           "n_step_transitions"]
 
 _FIELDS = ("state", "actions", "last_actions", "reward", "next_state", "terminated", "truncated")
 
@@ -39,6 +40,9 @@ class TransitionBatch:
         terminated: ``(B,)`` bool, true MDP end (no bootstrap).
         truncated: ``(B,)`` bool, time-limit end (bootstraps).
         mask: ``(B,)`` float32, 1 = valid sample; None = all valid.
+        discount: ``(B,)`` float32, the factor of the bootstrap: ``gamma**h`` for an
+            ``h``-step transition (:func:`n_step_transitions`); None: one-step transitions,
+            whose factor is the learner's ``gamma``.
     """
 
     state: torch.Tensor
@@ -49,6 +53,7 @@ class TransitionBatch:
     terminated: torch.Tensor
     truncated: torch.Tensor
     mask: torch.Tensor | None = None
+    discount: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         if self.state.ndim != 2:
@@ -59,8 +64,9 @@ class TransitionBatch:
         n = self.actions.shape[1]
         expect = {"state": (b, s), "actions": (b, n), "last_actions": (b, n), "reward": (b,),
                   "next_state": (b, s), "terminated": (b,), "truncated": (b,)}
-        if self.mask is not None:
-            expect["mask"] = (b,)
+        for name in ("mask", "discount"):
+            if getattr(self, name) is not None:
+                expect[name] = (b,)
         for name, shape in expect.items():
             t = getattr(self, name)
             if tuple(t.shape) != shape:
@@ -74,6 +80,8 @@ class TransitionBatch:
         for name in ("state", "reward", "next_state"):
             if not getattr(self, name).is_floating_point():
                 raise ValueError(f"{name} must be floating point, got {getattr(self, name).dtype}")
+        if self.discount is not None and not self.discount.is_floating_point():
+            raise ValueError(f"discount must be floating point, got {self.discount.dtype}")
 
     def __len__(self) -> int:
         return int(self.state.shape[0])
@@ -139,7 +147,67 @@ def _validate_arrays(state: np.ndarray, actions: np.ndarray, last_actions: np.nd
 
 
 def _batch(arrays: dict[str, np.ndarray], idx: np.ndarray) -> TransitionBatch:
-    return TransitionBatch(**{k: torch.from_numpy(arrays[k][idx]) for k in _FIELDS})
+    extra = ("discount",) if "discount" in arrays else ()
+    return TransitionBatch(**{k: torch.from_numpy(arrays[k][idx]) for k in (*_FIELDS, *extra)})
+
+
+def n_step_transitions(arrays: dict[str, np.ndarray], episode: np.ndarray, n: int,
+                       gamma: float) -> dict[str, np.ndarray]:
+    """``n``-step transitions of one-step ones (Sutton & Barto 2018, section 7.1; the
+    multi-step returns of Rainbow, Hessel et al. 2018): row ``t`` of an episode becomes
+
+    ``(s_t, u_t, u_{t-1}, R_t, s_{t+h}, terminated_{t+h-1}, truncated_{t+h-1})`` with
+    ``h = min(n, rows left in the episode from t)``, ``R_t = sum_{k<h} gamma^k r_{t+k}``
+    and the bootstrap factor ``discount_t = gamma^h``,
+
+    so the target ``R_t + discount_t (1 - terminated) Q(s_{t+h}, .)`` stops at a true end
+    and, at a time limit (the end of a recorded case), bootstraps from the last state with
+    the factor of the steps actually taken.
+
+    Args:
+        arrays: the seven fields of one-step transitions (:data:`_FIELDS`), ``(T, ...)``,
+            the rows of each episode contiguous and in time order, each row's
+            ``next_state`` the next row's ``state`` within an episode.
+        episode: ``(T,)`` the episode (case) of each row; a change of value starts a new one.
+        n: steps (>= 1; 1 returns the rows with ``discount = gamma``).
+        gamma: the discount per step, in [0, 1].
+    Returns:
+        The seven fields plus ``discount`` ``(T,)`` float32 (``reward`` float32, summed in
+        float64).
+
+    Raises:
+        ValueError: an episode's rows are not contiguous, or a row other than an episode's
+            last ends it (terminated or truncated).
+    """
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    if not 0.0 <= gamma <= 1.0:
+        raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+    ep = np.asarray(episode)
+    t = len(ep)
+    if ep.shape != (t,) or arrays["reward"].shape != (t,):
+        raise ValueError(f"episode must be (T,) with T = {arrays['reward'].shape[0]} rows, got "
+                         f"{ep.shape}")
+    starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]]) if t else np.zeros(0, np.int64)
+    if len(np.unique(ep[starts])) != len(starts):
+        raise ValueError("the rows of an episode must be contiguous (one block per episode)")
+    ends = np.r_[starts[1:], t] - 1                        # each episode's last row
+    last = np.repeat(ends, np.diff(np.r_[starts, t]))      # (T,) the last row of each row's
+    rows = np.arange(t)
+    done = np.asarray(arrays["terminated"]) | np.asarray(arrays["truncated"])
+    if (done & (rows != last)).any():
+        raise ValueError("an episode ends (terminated or truncated) before its last row")
+    h = np.minimum(n, last - rows + 1)                     # steps of each row's return
+    ret = np.zeros(t)
+    for k in range(n):
+        take = k < h
+        ret[take] += gamma**k * np.asarray(arrays["reward"], np.float64)[rows[take] + k]
+    j = rows + h - 1                                       # the row the bootstrap comes from
+    out = {k: np.asarray(arrays[k]) for k in ("state", "actions", "last_actions")}
+    out.update(reward=ret.astype(np.float32),
+               **{k: np.asarray(arrays[k])[j] for k in ("next_state", "terminated", "truncated")},
+               discount=(float(gamma) ** h).astype(np.float32))
+    return out
 
 
 class TransitionSet:
@@ -157,11 +225,13 @@ class TransitionSet:
 
     def __init__(self, state: np.ndarray, actions: np.ndarray, last_actions: np.ndarray,
                  reward: np.ndarray, next_state: np.ndarray, terminated: np.ndarray,
-                 truncated: np.ndarray):
+                 truncated: np.ndarray, discount: np.ndarray | None = None):
         self._arrays = _validate_arrays(state, actions, last_actions, reward, next_state,
                                         terminated, truncated)
         if len(self) == 0:
             raise ValueError("a TransitionSet needs at least one transition")
+        if discount is not None:
+            self._arrays["discount"] = _valid_discount(discount, len(self))
 
     @classmethod
     def from_arrays(cls, *, state: np.ndarray, actions: np.ndarray, reward: np.ndarray,
@@ -193,15 +263,33 @@ class TransitionSet:
         return cls(state, actions, last_actions, reward, next_state, terminated, truncated)
 
     @classmethod
-    def from_transitions(cls, transitions: Any) -> TransitionSet:
+    def from_transitions(cls, transitions: Any, *, n_step: int = 1,
+                         gamma: float = 0.99) -> TransitionSet:
         """Build from a mapping or an object with ``as_dict()`` holding the seven fields
         (e.g. ``vdmadrl.sim.spaces.Transitions``); other keys (``caseid``, ``step``) are
-        ignored."""
+        ignored, except with ``n_step > 1``: the transitions then become ``n_step``-step
+        ones (:func:`n_step_transitions`) within each run of consecutive ``step`` of a
+        ``caseid`` (a gap in the steps ends the window there: it bootstraps from the row's
+        own next state)."""
         d = transitions.as_dict() if hasattr(transitions, "as_dict") else dict(transitions)
         missing = [k for k in _FIELDS if k not in d]
         if missing:
             raise ValueError(f"transitions lack the field(s) {missing}")
-        return cls(**{k: d[k] for k in _FIELDS})
+        if n_step == 1:
+            return cls(**{k: d[k] for k in _FIELDS})
+        for k in ("caseid", "step"):
+            if k not in d:
+                raise ValueError(f"n_step > 1 needs the transitions' {k!r} (the rows' order)")
+        case, step = np.asarray(d["caseid"]), np.asarray(d["step"])
+        arrays = {k: np.asarray(d[k]) for k in _FIELDS}
+        run_start = np.r_[True, (case[1:] != case[:-1]) | (step[1:] != step[:-1] + 1)]
+        # a window never crosses a gap; a cut inside a case is treated as its end there
+        ends_here = np.r_[run_start[1:], True]
+        fake_end = ends_here & ~(arrays["terminated"] | arrays["truncated"])
+        cut = dict(arrays, truncated=arrays["truncated"] | fake_end)
+        out = n_step_transitions(cut, np.cumsum(run_start), n_step, gamma)
+        out["truncated"] = np.asarray(arrays["truncated"])[_bootstrap_rows(run_start, n_step)]
+        return cls(**out)
 
     def __len__(self) -> int:
         return int(self._arrays["state"].shape[0])
@@ -240,6 +328,24 @@ class TransitionSet:
         return _batch(self._arrays, rng.integers(0, len(self), size=batch_size))
 
 
+def _bootstrap_rows(run_start: np.ndarray, n: int) -> np.ndarray:
+    """The row each row's ``n``-step window ends at, windows cut at ``run_start``."""
+    t = len(run_start)
+    starts = np.flatnonzero(run_start)
+    last = np.repeat(np.r_[starts[1:], t] - 1, np.diff(np.r_[starts, t]))
+    rows = np.arange(t)
+    return rows + np.minimum(n, last - rows + 1) - 1
+
+
+def _valid_discount(discount: np.ndarray, t: int) -> np.ndarray:
+    d = np.asarray(discount, dtype=np.float32)
+    if d.shape != (t,):
+        raise ValueError(f"discount must have shape ({t},), got {d.shape}")
+    if not np.all((d >= 0) & (d <= 1)):
+        raise ValueError("discount must be in [0, 1]")
+    return d
+
+
 class ReplayBuffer:
     """Ring buffer of transitions for online training.
 
@@ -248,6 +354,9 @@ class ReplayBuffer:
         state_dim: S.
         n_agents: N.
     """
+
+    needs_episode = False
+    """Whether ``add`` takes each row's episode (the online rounds pass it where True)."""
 
     def __init__(self, capacity: int, state_dim: int, n_agents: int):
         if capacity < 1 or state_dim < 1 or n_agents < 1:
@@ -313,3 +422,82 @@ class ReplayBuffer:
                                  f"(n,) + {self._arrays[k].shape[1:]}")
             self._arrays[k][:n] = v
         self._size, self._next = n, int(state["next"])
+
+
+class NStepReplayBuffer(ReplayBuffer):
+    """A :class:`ReplayBuffer` of ``n``-step transitions (:func:`n_step_transitions`):
+    ``add`` takes each row's ``episode`` and holds an episode's rows until its last one
+    (terminated or truncated) arrives, then stores the episode's ``n``-step transitions,
+    each with its bootstrap factor ``discount``. The online rounds run every case to its
+    end before the updates, so the updates see every finished episode, as with
+    one-step replay.
+
+    Args:
+        capacity, state_dim, n_agents: as :class:`ReplayBuffer`.
+        n: steps per transition (>= 2; 1 is the plain :class:`ReplayBuffer`).
+        gamma: the discount per step.
+    """
+
+    needs_episode = True
+
+    def __init__(self, capacity: int, state_dim: int, n_agents: int, *, n: int, gamma: float):
+        super().__init__(capacity, state_dim, n_agents)
+        if n < 2:
+            raise ValueError(f"n must be >= 2 (n = 1: ReplayBuffer), got {n}")
+        self.n, self.gamma = int(n), float(gamma)
+        self._arrays["discount"] = np.zeros(capacity, np.float32)
+        self._pending: dict[int, list[dict[str, np.ndarray]]] = {}
+
+    def add(self, *, state: np.ndarray, actions: np.ndarray, last_actions: np.ndarray,
+            reward: np.ndarray, next_state: np.ndarray, terminated: np.ndarray,
+            truncated: np.ndarray, episode: np.ndarray | None = None) -> None:
+        """Append ``M`` one-step transitions of the episodes ``episode (M,)`` (the rows of
+        one episode in time order, over calls and within one); an episode's rows are stored
+        as ``n``-step transitions when its last row (terminated or truncated) comes."""
+        rows = _validate_arrays(state, actions, last_actions, reward, next_state, terminated,
+                                truncated)
+        if episode is None:
+            raise ValueError("an n-step replay buffer needs each row's episode (episode=)")
+        ep = np.asarray(episode, dtype=np.int64)
+        if ep.shape != rows["reward"].shape:
+            raise ValueError(f"episode must be (M={len(rows['reward'])},), got {ep.shape}")
+        for i, e in enumerate(ep.tolist()):
+            self._pending.setdefault(e, []).append({k: v[i] for k, v in rows.items()})
+            if rows["terminated"][i] or rows["truncated"][i]:
+                self._store(self._pending.pop(e))
+
+    def _store(self, steps: list[dict[str, np.ndarray]]) -> None:
+        arrays = {k: np.stack([s[k] for s in steps]) for k in _FIELDS}
+        out = n_step_transitions(arrays, np.zeros(len(steps), np.int64), self.n, self.gamma)
+        m = len(steps)
+        if m > self.capacity:
+            out = {k: v[-self.capacity:] for k, v in out.items()}
+            m = self.capacity
+        idx = (self._next + np.arange(m)) % self.capacity
+        for k, v in out.items():
+            self._arrays[k][idx] = v
+        self._next = int((self._next + m) % self.capacity)
+        self._size = min(self._size + m, self.capacity)
+
+    def state_dict(self) -> dict[str, Any]:
+        """As :meth:`ReplayBuffer.state_dict`, with the discounts; the episodes still open
+        are held too (none between the online rounds)."""
+        n = self._size
+        pending = [(e, i, s) for e, steps in self._pending.items() for i, s in enumerate(steps)]
+        return {**super().state_dict(), "n": self.n, "gamma": self.gamma,
+                "discount": torch.from_numpy(self._arrays["discount"][:n].copy()),
+                "pending_episode": torch.tensor([e for e, _, _ in pending], dtype=torch.int64),
+                **{f"pending_{k}": torch.from_numpy(np.stack([s[k] for _, _, s in pending]))
+                   for k in _FIELDS if pending}}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if int(state.get("n", 1)) != self.n or float(state.get("gamma", -1)) != self.gamma:
+            raise ValueError(f"n-step buffer mismatch: saved n={state.get('n')}, "
+                             f"gamma={state.get('gamma')}; this buffer n={self.n}, "
+                             f"gamma={self.gamma}")
+        super().load_state_dict(state)
+        self._arrays["discount"][:self._size] = state["discount"].numpy()
+        self._pending = {}
+        for i, e in enumerate(state["pending_episode"].tolist()):
+            self._pending.setdefault(e, []).append(
+                {k: state[f"pending_{k}"][i].numpy() for k in _FIELDS})

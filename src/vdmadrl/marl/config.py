@@ -101,6 +101,16 @@ class LearnerConfig:
     the largest and the padding is masked in every max/argmax. None: all agents use all."""
     gamma: float = 0.99
     """Discount per 30-s step."""
+    n_step: int = 1
+    """Steps of the TD target's return (1: the paper's one-step target). ``n > 1``: the
+    ``n``-step return ``sum_{k<h} gamma^k r_{t+k} + gamma^h (1 - terminated) Q_target(s_{t+h},
+    u')`` with ``h = min(n, steps left in the case)`` (at a case's end a time limit still
+    bootstraps, with ``gamma^h``); online replay holds ``n``-step transitions
+    (:class:`~vdmadrl.marl.buffer.NStepReplayBuffer`), offline data are made ``n``-step per
+    case (:meth:`~vdmadrl.marl.buffer.TransitionSet.from_transitions`). Feed-forward agents
+    only. The transitions come from the behaviour policy of the time (epsilon-greedy, the
+    record), uncorrected: the bias that Rainbow (Hessel et al. 2018) and R2D2 (Kapturowski
+    et al. 2019, n = 5) accept for the faster propagation of the value."""
     optimizer: Literal["adam", "rmsprop"] = "adam"
     lr: float = 5e-4
     adam_eps: float = 1e-8
@@ -183,6 +193,7 @@ class LearnerConfig:
         within("sequence_length", self.sequence_length, 1, 100_000)
         within("target_update_interval", self.target_update_interval, 1, MAX_UPDATES)
         within("max_joint_actions", self.max_joint_actions, 1, 1_000_000)
+        within("n_step", self.n_step, 1, 1000)
         for k in self.n_actions_per_agent or ():
             within("n_actions_per_agent", k, 1, MAX_LEVELS)
         if self.agent == "gru":

@@ -343,9 +343,11 @@ class StackedLearner:
             values = [getattr(b, f.name) for b in full]
             if all(v is None for v in values):
                 continue
-            if any(v is None for v in values):  # a mask for some runs only
-                values = [torch.ones(len(b)) if v is None else v for b, v in
-                          zip(full, values, strict=True)]
+            if any(v is None for v in values):
+                if f.name != "mask":  # n-step discounts: the runs share their config
+                    raise ValueError(f"the runs' batches must all have {f.name} or none")
+                values = [torch.ones(len(b)) if v is None else v for b, v in  # a mask for
+                          zip(full, values, strict=True)]                    # some runs only
             if len(values) == 1:
                 out[f.name] = values[0].unsqueeze(0).to(self.device)
             else:

@@ -172,7 +172,8 @@ def mixing_loss(mixer: Mixer, target_mixer: Mixer, batch: TransitionBatch, q: to
             max2 = masked_q(q2_target, avail_actions).max(dim=-1).values
             next_value = target_mixer(chosen2, s2, actions=one_hot(greedy_next, k),
                                       max_agent_qs=max2)
-        y = losses.td_target(batch.reward, next_value, batch.terminated, cfg.gamma)
+        y = losses.td_target(batch.reward, next_value, batch.terminated, cfg.gamma,
+                             batch.discount)
 
     q_tot = mixer(chosen, s, actions=a_oh, max_agent_qs=max_now)
     metrics: dict[str, torch.Tensor] = {}

@@ -36,8 +36,9 @@ def _check_same(name: str, a: torch.Tensor, ref: torch.Tensor) -> None:
 
 
 def td_target(reward: torch.Tensor, next_value: torch.Tensor, terminated: torch.Tensor,
-              gamma: float) -> torch.Tensor:
-    """1-step target ``y = r + gamma (1 - terminated) V(s')`` (no gradient).
+              gamma: float, discount: torch.Tensor | None = None) -> torch.Tensor:
+    """1-step target ``y = r + gamma (1 - terminated) V(s')`` (no gradient); with
+    ``discount``, the multi-step one ``y = R + discount (1 - terminated) V(s_{t+h})``.
 
     Only ``terminated`` (a true end of the MDP) stops the bootstrap. A time-limit end
     (``truncated``, e.g. the end of a recorded case) still bootstraps from ``s'``
@@ -48,6 +49,9 @@ def td_target(reward: torch.Tensor, next_value: torch.Tensor, terminated: torch.
         next_value: ``(B,)``, the target network's value at ``s'`` (double-Q action).
         terminated: ``(B,)`` bool.
         gamma: discount in [0, 1].
+        discount: ``(B,)`` each target's bootstrap factor (``gamma**h`` for an ``h``-step
+            return in ``reward``, :func:`vdmadrl.marl.buffer.n_step_transitions`); None:
+            ``gamma``.
     Returns:
         ``(B,)``, detached.
     """
@@ -56,7 +60,10 @@ def td_target(reward: torch.Tensor, next_value: torch.Tensor, terminated: torch.
     if terminated.dtype != torch.bool:
         raise ValueError(f"terminated must be bool, got {terminated.dtype}")
     not_done = (~terminated).to(reward.dtype)
-    return (reward + gamma * not_done * next_value).detach()
+    if discount is None:
+        return (reward + gamma * not_done * next_value).detach()
+    _check_same("discount", discount, reward)
+    return (reward + discount * not_done * next_value).detach()
 
 
 def masked_mean(x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:

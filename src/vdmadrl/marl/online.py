@@ -262,7 +262,8 @@ def rollout_round_stacked(envs: BatchedEnv | Sequence[BatchedEnv], learner: Stac
         next_state, reward, terminated, truncated = envs.step(runs, actions, stepping)
         for j in np.flatnonzero(stepping):
             lv = live[j]
-            rows = {} if hidden is None else {"episode": episode_idx[j][lv]}  # a SequenceBuffer's
+            rows = ({"episode": episode_idx[j][lv]} if buffers[j].needs_episode  # sequences,
+                    else {})                                                   # n-step
             buffers[j].add(state=state[j][lv], actions=actions[j][lv], last_actions=last[j][lv],
                            reward=reward[j][lv], next_state=next_state[j][lv],
                            terminated=terminated[j][lv], truncated=truncated[j][lv], **rows)

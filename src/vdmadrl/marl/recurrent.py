@@ -43,7 +43,7 @@ import torch
 from torch import nn
 
 from vdmadrl.io import damaged, load_torch
-from vdmadrl.marl.buffer import ReplayBuffer, TransitionBatch, TransitionSet
+from vdmadrl.marl.buffer import NStepReplayBuffer, ReplayBuffer, TransitionBatch, TransitionSet
 from vdmadrl.marl.config import LearnerConfig, config_from_dict
 from vdmadrl.marl.core import StackedLearner
 from vdmadrl.marl.learner import Learner, LearnerBase, LearnerNets, mixing_loss
@@ -439,6 +439,9 @@ def replay_buffer(config: LearnerConfig, capacity: int, state_dim: int,
     if config.agent == "gru":
         return SequenceBuffer(capacity, state_dim, n_agents,
                               sequence_length=config.sequence_length, burn_in=config.burn_in)
+    if config.n_step > 1:
+        return NStepReplayBuffer(capacity, state_dim, n_agents, n=config.n_step,
+                                 gamma=config.gamma)
     return ReplayBuffer(capacity, state_dim, n_agents)
 
 
@@ -449,7 +452,7 @@ def offline_dataset(transitions: Any, config: LearnerConfig) -> TransitionSet | 
     if config.agent == "gru":
         return SequenceSet.from_transitions(transitions, sequence_length=config.sequence_length,
                                             burn_in=config.burn_in)
-    return TransitionSet.from_transitions(transitions)
+    return TransitionSet.from_transitions(transitions, n_step=config.n_step, gamma=config.gamma)
 
 
 def check_data(config: LearnerConfig, data: Any) -> None:

@@ -292,6 +292,9 @@ class SequenceBuffer:
         sequence_length, burn_in: the chunk layout (``LearnerConfig`` fields).
     """
 
+    needs_episode = True
+    """``add`` takes each row's episode (the online rounds pass it)."""
+
     def __init__(self, capacity: int, state_dim: int, n_agents: int, *, sequence_length: int,
                  burn_in: int):
         if capacity < 1 or state_dim < 1 or n_agents < 1:
