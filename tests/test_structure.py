@@ -72,3 +72,91 @@ def test_one_source_per_fact():
     # track units: the unit strings of the Orchestra tracks live in signals.py only
     assert _defining(r"mcg/mL") == ["signals.py"]                # VitalDB's own spelling
     assert _defining(r"TRACK_UNITS\s*(:[^=]*)?=") == ["signals.py"]
+
+
+# --------------------------------------------------------------------------------------
+# pointers: every file the code and the docs name is in the repository
+
+ROOT = SRC.parents[1]
+
+_SCANNED = (
+    [*ROOT.joinpath("src").rglob("*.py"), *ROOT.joinpath("src").rglob("*.md"),
+     *ROOT.joinpath("benchmarks").rglob("*.py"), *ROOT.joinpath("benchmarks").rglob("*.md"),
+     *ROOT.joinpath("docs").rglob("*.md"), ROOT / "README.md", ROOT / "Makefile",
+     *ROOT.joinpath("tests").rglob("*.py")]
+)
+
+_MD_NAME = re.compile(r"[\w./-]*\.md\b")
+"""A Markdown file's name, with the path written before it (``docs/paper/README.md``)."""
+
+_OUTSIDE = re.compile(r"[\w./-]*\bshared[/][\w./-]*")
+"""A path through a ``shared`` folder: the developers' notes beside the checkout, which a
+user's clone does not have."""
+
+_GENERATED = re.compile(r"(^|/)(report\.md|tables\.md)$|\.report\.md$")
+"""The names of what the commands write, which the docs name without the run folder that
+holds them: ``report.md`` (``reproduce``, ``evaluate``), ``tables.md`` (``sim compare``) and
+a dataset's ``FILE.report.md`` (``data prepare``)."""
+
+
+def _resolves(name: str, where: Path) -> bool:
+    """Whether ``name``, as written in the file ``where``, is a path in the repository:
+    relative to the repository root, ``docs/``, the file's folder or any folder above it."""
+    bases = [ROOT, ROOT / "docs", *[p for p in where.parents if ROOT in (p, *p.parents)]]
+    return any((b / name).exists() and ROOT in (b / name).resolve().parents for b in bases)
+
+
+def test_no_pointer_outside_the_repository():
+    """Every ``.md`` file the code, the tests and the docs name (a section of a reference, a
+    design note) is a file of the repository, or the name of a report the commands write;
+    nothing names a path through a ``shared`` folder outside it."""
+    bad: list[str] = []
+    for path in sorted(_SCANNED):
+        rel = path.relative_to(ROOT)
+        for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+            names = {m.group(0) for m in _OUTSIDE.finditer(line)}
+            for m in _MD_NAME.finditer(line):
+                url = m.group(0).startswith("//") or line[max(m.start() - 1, 0)] == ":"
+                if not url and not m.group(0).endswith("/.md") and m.group(0) != ".md":
+                    names.add(m.group(0))      # not a URL's path, not a bare suffix
+            for name in sorted(names):
+                name = name.rstrip(".").lstrip("/")
+                if not (_GENERATED.search(name) or _resolves(name, path)):
+                    bad.append(f"{rel}:{n}: {name}")
+    assert not bad, "pointers to files that are not in the repository:\n" + "\n".join(bad)
+
+
+def _slug(heading: str) -> str:
+    """GitHub's anchor of a Markdown heading."""
+    text = re.sub(r"[`*_]|\[([^\]]*)\]\([^)]*\)", r"\1", heading.strip().lower())
+    return re.sub(r"[^\w\- ]", "", text).replace(" ", "-")
+
+
+def _anchors(md: Path) -> set[str]:
+    out: set[str] = set()
+    fenced = False
+    for line in md.read_text(encoding="utf-8").splitlines():
+        if line.startswith("```"):
+            fenced = not fenced
+        elif not fenced and (m := re.match(r"#{1,6}\s+(.*?)\s*#*\s*$", line)):
+            slug, k = _slug(m.group(1)), 1
+            while slug in out:
+                slug, k = f"{_slug(m.group(1))}-{k}", k + 1
+            out.add(slug)
+    return out
+
+
+def test_links_to_a_section_find_it():
+    """A Markdown link to a section of a Markdown file, or of its own file (``(#anchor)``),
+    names a heading that exists, so moving a section cannot leave a dead link."""
+    bad = []
+    link = re.compile(r"\]\(([^)\s#]*)#([^)\s]+)\)")
+    for path in sorted(p for p in _SCANNED if p.suffix == ".md"):
+        for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+            for target, anchor in link.findall(line):
+                if "://" in target:
+                    continue
+                md = (path.parent / target) if target else path
+                if md.suffix == ".md" and md.exists() and anchor not in _anchors(md):
+                    bad.append(f"{path.relative_to(ROOT)}:{n}: {target}#{anchor}")
+    assert not bad, "links to sections that do not exist:\n" + "\n".join(bad)

@@ -1,4 +1,4 @@
-"""`vdmadrl reproduce`: the stages of DESIGN.md §1 as top-level functions, wired together.
+"""`vdmadrl reproduce`: the pipeline's stages as top-level functions, wired together.
 
 Per department: the synthetic cohort (unless a ``source`` is given), `data prepare`,
 `sim compare` (the paper's Tables I/II), the training simulator; then every department x

@@ -4,8 +4,8 @@ Every other module names signals by their canonical lowercase name (``bis``, ``m
 and asks this module for the VitalDB track, the unit and the valid range. Units are fixed
 at the I/O boundary; nothing downstream converts.
 
-Sources: DESIGN.md §3; track names and units from the VitalDB open-dataset overview and
-``vitaldb.TRACK_INFO`` (vitaldb 1.7.2). Valid ranges are physiological plausibility
+Sources (``docs/references.md`` §V1): track names and units from the VitalDB open-dataset
+overview and ``vitaldb.TRACK_INFO`` (vitaldb 1.7.2). Valid ranges are physiological plausibility
 limits used to turn artefacts into NaN (they are not alarm limits):
 
 * BIS is defined on 0-100; 0 means "no signal" on the BIS Vista and is treated as missing.
@@ -112,10 +112,10 @@ PHYSIO: tuple[str, ...] = ("bis", "mbp", "hr", "bt", "rr")
 """Monitored vital signs."""
 
 NEXT_STATE: tuple[str, ...] = (*PHYSIO, "ppf_cp", "ppf_ce", "rftn_cp", "rftn_ce")
-"""The 9 signals a patient model predicts at t+1 (DESIGN.md §4)."""
+"""The 9 signals a patient model predicts at t+1."""
 
 STATE: tuple[str, ...] = (*DEMOGRAPHICS, *NEXT_STATE, "ppf_vol", "rftn_vol")
-"""The 15-feature state of the Markov game, in order (DESIGN.md §4). Volumes are the
+"""The 15-feature state of the Markov game, in order. Volumes are the
 unwrapped cumulative mL since the start of the case."""
 
 ACTIONS: tuple[str, ...] = ("ppf_dose", "rftn_dose")

@@ -1,4 +1,4 @@
-"""Metrics against hand-computed values (pkpd.md §5; Varvel 1992; Liu 2006)."""
+"""Metrics against hand-computed values (``docs/references.md`` §P7: Varvel 1992; Liu 2006)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Known answers on one-step matrix games and the QMIX two-step game.
 
-Setup (marl.md 2.2): uniform data over all joint actions (every cell once per batch, or
-uniform minibatches of 32 for QPLEX), constant state, pymarl-sized mixers (default sizes),
+Setup (``docs/references.md`` §M4): uniform data over all joint actions (every cell once per
+batch, or uniform minibatches of 32 for QPLEX), constant state, pymarl-sized mixers (default sizes),
 Adam, alpha = 0.1, targets = the payoffs (terminal one-step games). The agents are one
 shared MLP with a one-hot agent id, as in the reference runs. Where values tie, any action
 of the tied block passes.
@@ -164,7 +164,7 @@ def test_nonmonotonic_qtran_finds_optimum_and_is_consistent(seed, agent):
 def test_nonmonotonic_qplex_finds_optimum_with_noisy_minibatches(agent):
     """Fast regime: minibatches of 32, Adam 1e-3, 1500 updates, seed 0. In this regime 2 of
     3 seeds found (0, 0) within 2000 updates (seed 2 did not); short full-batch runs stall
-    (marl.md 1.4 item 7). The slow test below checks the pymarl regime on 3 seeds.
+    (``docs/references.md`` §M2). The slow test below checks the pymarl regime on 3 seeds.
     GRU agents need about twice the updates: (0, 0) on 1 of 3 seeds after 1500, on 3 of 3
     after 3000 (hence slow). How near 8 Q_tot(0, 0) is after 1500 noisy steps depends on the
     CPU's float kernels (the trajectory is chaotic): within 0.5 on the Intel Xeon the test was
@@ -215,7 +215,7 @@ def test_climbing_nonmonotone_methods_find_optimum(mixer, n_updates, lr, seed, a
     assert greedy(learner) == (0, 0)
     if MIXERS[mixer].has_central_q:
         # Q* ~ payoff; the -30 cells converge last (within ~2, as the -100 cells of the
-        # penalty game in marl.md 2.3)
+        # penalty game, ``docs/references.md`` §M4)
         np.testing.assert_allclose(q_table(learner, central=True), CLIMBING, atol=2.0)
     if mixer == "qtran":
         np.testing.assert_allclose(q_table(learner), CLIMBING, atol=0.1)

@@ -20,7 +20,7 @@ Options (:class:`CohortConfig`), each an extra rule after those:
 
 Why the options exist: on the real table, "arterial line + >= 120 min of anesthesia" gives
 exactly the VD-MADRL paper's thoracic count of 459 (and 605 general cases against the
-paper's 550); see ``shared/vitaldb/README.md``.
+paper's 550); see ``vdmadrl/resources/COHORT_SUMMARY_README.md``.
 """
 
 from __future__ import annotations

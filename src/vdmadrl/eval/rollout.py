@@ -44,13 +44,13 @@ is the paper's cumulative reward. A recorded case with gaps keeps its recorded r
 Running a policy
 ----------------
 :func:`rollout` runs a :class:`~vdmadrl.eval.policies.Policy` on a
-:class:`~vdmadrl.sim.env.BatchedAnesthesiaEnv` for each case, from the case's first record
-for its recorded length (DESIGN.md §4), and records what the env's ``info`` reports. The env
-is the training env itself (with :class:`~vdmadrl.sim.dynamics.ModelDynamics` for the learned
-model, :class:`~vdmadrl.sim.dynamics.TruePatientDynamics` for the true patient), so there is one
-transition: agents step it with levels, the PID, the clinician and the replay with doses in
-mL (:meth:`~vdmadrl.sim.env.BatchedAnesthesiaEnv.step_doses`, clipped to [0, 10 mL], the
-pump's 1200 mL/h over 30 s).
+:class:`~vdmadrl.sim.env.BatchedAnesthesiaEnv` for each case, from the case's first record for
+its recorded length (as long as the case lasted), and records what the env's ``info`` reports.
+The env is the training env itself (with :class:`~vdmadrl.sim.dynamics.ModelDynamics` for the
+learned model, :class:`~vdmadrl.sim.dynamics.TruePatientDynamics` for the true patient), so
+there is one transition: agents step it with levels, the PID, the clinician and the replay with
+doses in mL (:meth:`~vdmadrl.sim.env.BatchedAnesthesiaEnv.step_doses`, clipped to [0, 10 mL],
+the pump's 1200 mL/h over 30 s).
 
 :func:`human_frame` turns the recorded test cases into the same frame (``policy="human"``,
 ``env="recorded"``): the paper's "human experience" baseline.

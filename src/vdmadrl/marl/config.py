@@ -7,7 +7,7 @@ rejects unknown keys.
 References for the defaults: pymarl / EPyMARL (Adam 5e-4, gamma 0.99, grad-norm clip 10,
 hard target update every 200 gradient steps), the WQMIX paper (alpha = 0.1), QTRAN-base
 (L_td + 1.0 L_opt + 0.1 L_nopt) and the VD-MADRL paper (epsilon = max(0.1, 0.8 - 0.01 t)).
-See ``shared/reference/marl.md`` sections 1.0-1.7.
+Sources: ``docs/references.md`` §M1-M3.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@
   :class:`vdmadrl.marl.online.BatchedEnv`, with cases of different lengths; used by the
   online-loop tests and the throughput benchmark until the patient env exists.
 
-Payoffs and expected outcomes: ``shared/reference/marl.md`` section 2.
+Payoffs, their sources and the expected outcomes: ``docs/references.md`` §M4.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """Loss terms as pure tensor functions (no modules, no state).
 
 Shapes: ``B`` samples, ``N`` agents, ``K`` actions per agent, ``J = K**N`` joint actions.
-Every mean is a masked mean: ``sum(mask * x) / max(sum(mask), 1)`` (pitfall 5 of marl.md 1.7:
-normalise by the number of valid transitions).
+Every mean is a masked mean: ``sum(mask * x) / max(sum(mask), 1)`` (pitfall 5 of
+``docs/references.md`` §M3: normalise by the number of valid transitions).
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ propofol and remifentanil are different drugs with different action meanings, so
 buys nothing and would need an agent id to tell them apart. With ``share_params=True`` one
 MLP serves all agents and a one-hot agent id is appended to its input (pymarl's
 ``obs_agent_id``). Feed-forward agents suffice because both agents observe the full state
-(marl.md 1.7 item 12), which also makes transition-level replay exact.
+(``docs/references.md`` §M3, item 8), which also makes transition-level replay exact.
 
 Separate networks are evaluated in one batched matrix product (:class:`GroupedLinear`), so
 two agents cost about as much as one.

@@ -10,9 +10,9 @@ gradient step draws a uniform minibatch (with replacement) and calls
 as online training.
 
 Plain offline Q-learning over-estimates dose pairs the clinicians never gave (the bootstrap
-maximises over them and nothing corrects it; marl.md 4.1). ``LearnerConfig.cql_alpha > 0``
-adds a joint CQL penalty on Q_tot over every (propofol, remifentanil) pair; ``0`` (the
-default) reproduces the paper.
+maximises over them and nothing corrects it; ``docs/references.md`` §R1).
+``LearnerConfig.cql_alpha > 0`` adds a joint CQL penalty on Q_tot over every (propofol,
+remifentanil) pair; ``0`` (the default) reproduces the paper.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 :func:`case_statistics` computes, from what one case's devices recorded, the statistics of
 :data:`REPORT_TARGETS`; :func:`vdmadrl.physiology.synth.synthesize` writes them per case to
 ``DIR/case_stats.csv`` and :func:`cohort_report` summarises that file against the ranges
-VitalDB's adult TIVA cases show (``shared/reference/vitaldb.md`` §7.3; what ``data synth
+VitalDB's adult TIVA cases show (``docs/references.md`` §V3; what ``data synth
 --report`` prints).
 """
 
@@ -33,7 +33,7 @@ REPORT_TARGETS: dict[str, tuple[str, float, float]] = {
     "rftn_ug_kg_min": ("maintenance remifentanil (ug/kg/min)", 0.1, 0.15),
 }
 """Statistic -> (description, low, high): the ranges VitalDB's TIVA cases show (issue 3's
-"must show" list; sources in ``shared/reference/vitaldb.md`` §7.3). Maintenance is surgery,
+"must show" list; sources in ``docs/references.md`` §V3). Maintenance is surgery,
 ``[opstart, opend]``; induction is the pumps' start."""
 
 

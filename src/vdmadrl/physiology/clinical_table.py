@@ -8,7 +8,7 @@ nothing downstream reads them.
 
 Calibration: ``cohort_summary.json`` (ASA and optype counts of VitalDB's adult TIVA cases;
 Lee HC et al., Sci Data 2022;9:279, doi:10.1038/s41597-022-01411-5; CC BY-NC-SA 4.0) and
-``shared/reference/vitaldb.md`` §7.2 for the approach and position mix.
+``docs/references.md`` §V2 for the approach and position mix.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ CLINICAL_COLUMNS_74: tuple[str, ...] = (
 )
 """The 74 columns of VitalDB's clinical information table, in the API's order."""
 
-# vitaldb.md §7.2 (TIVA candidate cohort, n = 1,972 General / 582 Thoracic). Only the listed
+# docs/references.md §V2 (TIVA candidate cohort, n = 1,972 General / 582 Thoracic). Only the listed
 # categories are sampled (renormalised): the reference gives no counts for the rest.
 _APPROACH_COUNTS = {
     "general": {"Open": 1344, "Videoscopic": 610, "Robotic": 18},

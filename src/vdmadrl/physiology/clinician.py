@@ -2,7 +2,7 @@
 
 **[assumption]** throughout: a rule-based model of SNUH-style propofol/remifentanil
 effect-site TCI practice, calibrated so that the synthetic cohort's statistics match
-VitalDB (``vitaldb.md`` §7.3; checked by :func:`vdmadrl.physiology.simulate.
+VitalDB (``docs/references.md`` §V3; checked by :func:`vdmadrl.physiology.simulate.
 cohort_statistics`). What it does, per case:
 
 1. **Induction** (at the timeline's ``induction``): propofol CT 3.5-6 ug/mL, remifentanil

@@ -5,7 +5,7 @@ the arterial line, the cuff cycle, an injected fault); :func:`device_tracks` tur
 per-second signals of the closed-loop engine into the records the devices write;
 :func:`write_case_vital` writes them with VitalDB's units, display ranges and colours.
 
-**Devices** (:class:`DeviceConfig`; VitalDB's device intervals, ``vitaldb.md`` §1):
+**Devices** (:class:`DeviceConfig`; VitalDB's device intervals, ``docs/references.md`` §V1):
 
 * ``BIS/BIS`` and ``BIS/SQI`` every 1 s (a fixed sub-second phase), 0 until the sensor is on
   and during short dropouts (a few per hour, seconds long; ~1 % of cases get one of 3-15

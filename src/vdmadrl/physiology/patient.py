@@ -1,8 +1,8 @@
 """A cohort of true patients: covariates plus sampled inter-individual variability (IIV).
 
 The synthetic VitalDB generates every case from a *true patient* whose PK/PD differs from
-the pump's nominal model (``pkpd.md`` §4.12): the pump shows Schnider/Minto CP/CE on the
-covariates, the patient responds with Eleveld PK plus sampled IIV, an individual Bouillon
+the pump's nominal model (``docs/references.md`` §P6): the pump shows Schnider/Minto CP/CE on
+the covariates, the patient responds with Eleveld PK plus sampled IIV, an individual Bouillon
 BIS surface and an individual Su hemodynamic model. That mismatch is what a learned
 simulator fitted on the cohort must cope with.
 
@@ -157,7 +157,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("stim_c50r", "ng/mL", "remifentanil Ce blocking half the response, 2.0", 0.3,
               "assumption", "pd"),
     # --- measurement noise [assumption] ---
-    ParamSpec("bis_noise_sd", "BIS", "SD of the raw BIS OU noise, 4 (vitaldb.md §7.4: 3-5)", 0.2,
+    ParamSpec("bis_noise_sd", "BIS", "SD of the raw BIS OU noise, 4 (published: 3-5)", 0.2,
               "assumption", "pd"),
 )
 """Every sampled true-patient parameter; ``PatientCohort.params`` has one ``(B,)`` array each."""
@@ -182,15 +182,15 @@ class CohortConfig:
         e0, stim_bis, stim_map, stim_hr, stim_c50r, bis_noise_sd: typical values.
         stim_max_block: the largest fraction of a stimulus response remifentanil can block.
         c50p_drift_sd, c50p_drift_tau_s: slow intra-patient Ornstein-Uhlenbeck drift of
-            ln C50p (``pkpd.md`` §4.10 suggests SD ~0.1, τ 20-40 min). **[assumption]** SD
-            0.2, τ 20 min: with the monitor's smoothing the displayed BIS is quieter, and this
-            drift keeps the time in BIS 40-60 of manual TCI (`data synth --report`, 200
-            General cases: median 0.75 [IQR 0.61-0.90]; Besch 2021 manual arm 74 [54-81] %,
-            Liu 2006 70 ± 21 %) where SD 0.1, τ 30 min gives 0.86.
-        bis_noise_tau_s: time constant of the raw BIS noise (pkpd.md §4.11: 10-30 s).
+            ln C50p (``docs/references.md`` §P4 suggests SD ~0.1, τ 20-40 min).
+            **[assumption]** SD 0.2, τ 20 min: with the monitor's smoothing the displayed BIS
+            is quieter, and this drift keeps the time in BIS 40-60 of manual TCI (`data synth
+            --report`, 200 General cases: median 0.75 [IQR 0.61-0.90]; Besch 2021 manual arm
+            74 [54-81] %, Liu 2006 70 ± 21 %) where SD 0.1, τ 30 min gives 0.86.
+        bis_noise_tau_s: time constant of the raw BIS noise (10-30 s, ``docs/references.md`` §P5).
         bis_smoothing_s: the BIS monitor's display smoothing (s; 0 = none): the displayed
             noise SD is ``bis_noise_sd·sqrt(τ/(τ + smoothing))`` = 3.0 by default, the
-            ``pkpd.md`` §4.11 value (:class:`~vdmadrl.physiology.pd.SmoothedOU`).
+            value of ``docs/references.md`` §P5 (:class:`~vdmadrl.physiology.pd.SmoothedOU`).
         mbp_noise_sd, hr_noise_sd, vital_noise_tau_s: noise of MAP (mmHg) and HR (/min).
         hemo: population constants of the hemodynamic model.
     """

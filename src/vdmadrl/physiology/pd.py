@@ -62,7 +62,8 @@ __all__ = [
 BOUILLON_2004: dict[str, float] = {
     "c50p": 4.47, "c50r": 19.3, "gamma": 1.43, "beta": 0.0, "e0": 97.4, "emax": 97.4,
 }
-"""Bouillon et al. 2004 BIS surface (C50p ug/mL, C50r ng/mL), as in PAS (``pkpd.md`` §4.7)."""
+"""Bouillon et al. (Anesthesiology 2004;100:1353) BIS surface (C50p ug/mL, C50r ng/mL), as in
+the Python Anesthesia Simulator, PAS (``docs/references.md`` §P2)."""
 
 
 def bouillon_bis(
@@ -107,7 +108,7 @@ def greco_bis(
 
     U = Up + Ur + β·Up·Ur (Greco et al. Pharmacol Rev 1995;47:331; used for BIS by e.g.
     the Ionescu 2021 simulator), BIS = E0 - Emax·U^γ/(1 + U^γ). There are no defaults:
-    published parameter sets differ (``pkpd.md`` §4.8), pass the one you mean. Negative
+    published parameter sets differ (``docs/references.md`` §P2), pass the one you mean. Negative
     concentrations count as 0, U is floored at 0 (a negative β cannot make it negative,
     which matters while a fit explores β), and the fraction is computed as expit(γ·ln U), so
     a large U^γ does not overflow.
@@ -144,7 +145,7 @@ class HemoConstants:
     """Population constants of the Su et al. 2023 hemodynamic model, with scalings.
 
     Published values (Su H, Koomen JV, Eleveld DJ, Struys MMRF, Colin PJ. BJA
-    2023;131:222, as read in AReS and AnaSim, ``pkpd.md`` §4.9): ``kout``, ``fb``,
+    2023;131:222, as read in AReS and AnaSim, ``docs/references.md`` §P3): ``kout``, ``fb``,
     ``k_tde``, ``tde_hr``, ``tde_sv``, ``hr_sv``, and every ``*_su`` coefficient.
 
     **[assumption]** Su's volunteers received no surgery and high concentrations; applied
@@ -340,7 +341,7 @@ class StimulusEvents:
     Each event is a plateau of ``amplitude`` from ``onset_s`` for ``duration_s`` seconds,
     reached with time constant ``tau_on_s`` and left with ``tau_off_s``; padding events
     have amplitude 0. **[assumption]**: shapes and sizes are this project's, after the
-    profiles reviewed in ``pkpd.md`` §4.11 (intubation pulse recovering over ~5 min,
+    profiles of ``docs/references.md`` §P5 (intubation pulse recovering over ~5 min,
     sustained surgery, random surgical events).
     """
 
@@ -435,7 +436,7 @@ def ventilator_rr(t_s: float | np.ndarray, *, on_s: np.ndarray, off_s: np.ndarra
 
     ``rr_set`` ``(B, K + 1)`` are the successive settings and ``change_s`` ``(B, K)`` the
     (sorted) times of the changes, ``inf`` when unused. **[assumption]**: VitalDB's
-    ventilated RR is a setting of 10-14 /min with rare changes (``vitaldb.md`` §7.3).
+    ventilated RR is a setting of 10-14 /min with rare changes (``docs/references.md`` §V3).
     """
     rr_set = np.asarray(rr_set)
     t = np.asarray(t_s, dtype=np.float64)
@@ -468,7 +469,7 @@ class SmoothedOU:
     dx = -x/τ dt + sd·sqrt(2/τ) dW and dy = (x - y)/τ_f dt. This is the BIS monitor's noise:
     the raw index ``x`` fluctuates from one EEG epoch to the next and the monitor displays a
     smoothed index (BIS monitors average over a selectable 10/15/30-s window, 15 s by
-    default **[unverified]**: manufacturer's documentation; ``pkpd.md`` §4.11 lists the
+    default **[unverified]**: manufacturer's documentation; ``docs/references.md`` §P5 lists the
     smoothing among the BIS measurement effects). A moving average of width W is modelled by
     its first-order equivalent τ_f = W; the drug signal itself is not filtered again here,
     because the Eleveld BIS delay was fitted on the displayed (already smoothed) BIS.

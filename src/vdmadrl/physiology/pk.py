@@ -28,8 +28,8 @@ scaling-and-squaring (Higham 2005), written in numpy because ``scipy.linalg.expm
 over a batch in Python; it agrees with ``scipy.linalg.expm`` to ~1e-15. ``(Ad, Bd)`` are
 cached per step length, so any step length is exact and costs one matrix-vector product.
 
-Models (parameters as in ``shared/reference/pkpd.md`` §4; the oracle test compares Schnider,
-Marsh and Minto with the ``tivatci`` package):
+Models (parameters as published, listed in ``docs/references.md`` §P1; the oracle test
+compares Schnider, Marsh and Minto with the ``tivatci`` package):
 
 * propofol ``schnider`` (Schnider et al. Anesthesiology 1998;88:1170, ke0 0.456 /min from
   Schnider et al. 1999;90:1502), ``marsh`` (Marsh et al. BJA 1991;67:41, Diprifusor rate

@@ -500,7 +500,7 @@ def cohort_statistics(result: Mapping[str, np.ndarray], scenario: Scenario,
                       cohort: PatientCohort) -> pd.DataFrame:
     """Per-case statistics of a :func:`simulate_cases` run, to compare with VitalDB.
 
-    The reference values (``vitaldb.md`` §7.3, derived from VitalDB: Lee HC et al. Sci Data
+    The reference values (``docs/references.md`` §V3, derived from VitalDB: Lee HC et al. Sci Data
     2022;9:279, CC BY-NC-SA 4.0, and from the clinical literature cited there) are
     checked per department by ``tests/physiology/test_simulate.py``
     (``test_calibration_matches_vitaldb``, marked slow).

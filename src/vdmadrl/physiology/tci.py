@@ -7,7 +7,7 @@ what this module returns per step, is:
 * ``rate_ml_h``: the infusion rate, mL/h, at most 1200 mL/h;
 * ``cp``, ``ce``: the **nominal** model's plasma and effect-site predictions (ug/mL for
   propofol, ng/mL for remifentanil) on the case's covariates: what the pump displays. They
-  are not the patient's true concentrations (``pkpd.md`` §4.12);
+  are not the patient's true concentrations (``docs/references.md`` §P6);
 * ``volume_ml``: the cumulative infused volume, mL (never reset here; syringe changes are
   the writer's business).
 

@@ -90,7 +90,8 @@ def load_cohort_summary(path: str | os.PathLike[str] | None = None) -> dict[str,
     """Read ``cohort_summary.json`` (aggregate statistics of VitalDB's adult TIVA cases).
 
     Source of the file: VitalDB (Lee HC et al., Sci Data 2022;9:279,
-    doi:10.1038/s41597-022-01411-5), CC BY-NC-SA 4.0; see ``shared/vitaldb/README.md``.
+    doi:10.1038/s41597-022-01411-5), CC BY-NC-SA 4.0; see
+    ``vdmadrl/resources/COHORT_SUMMARY_README.md``.
 
     Args:
         path: the JSON file. ``None`` looks at ``$VDMADRL_COHORT_SUMMARY``, then at the

@@ -1,8 +1,8 @@
 """The patient-model contract: a scikit-learn estimator from ``X`` at t to ``Y`` at t+1.
 
 Every learned patient model (the paper's random forest and its baselines) and the PK/PD model
-follow it, so they are fitted, compared and plugged into the env the same way (STYLE.md
-pattern 4):
+follow it, so they are fitted, compared and plugged into the env the same way (scikit-learn's
+estimator contract, from its developer guide, "Developing scikit-learn estimators"):
 
 * ``__init__`` only stores hyperparameters (including ``feature_set`` and ``random_state``);
 * ``fit(X, Y)`` returns ``self``; learned state ends in ``_`` and includes ``feature_set_``,

@@ -548,7 +548,7 @@ class PKPDPatientModel(PatientModel):
                              c50p=np.exp(p[2]), c50r=np.exp(p[3]), gamma=np.exp(p[4]),
                              beta=p[5]) - bis
 
-        # bounded far outside the published ranges (pkpd.md §4.7-4.8: E0 85-100, C50p
+        # bounded far outside the published ranges (docs/references.md §P2: E0 85-100, C50p
         # 3.4-6.0 ug/mL, C50r 8.8-25 ng/mL, gamma 1.1-3.4, beta 0.12-2.13): unbounded, the
         # search on small synthetic sets wandered to values whose products overflow
         lo = np.array([np.log(40.0), -np.inf, np.log(0.1), np.log(0.1), np.log(0.2), -1.0])

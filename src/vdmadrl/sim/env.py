@@ -4,7 +4,7 @@ Two agents, ``"propofol"`` and ``"remifentanil"``, each pick one of K dose level
 syringe over the next 30 s, :class:`~vdmadrl.sim.spaces.ActionLevels`) every step. The
 state is the 15 features of :data:`vdmadrl.signals.STATE`; the agents see it encoded by the
 :class:`~vdmadrl.sim.spaces.StateEncoder` (float32), the same encoding the offline dataset
-uses (:func:`~vdmadrl.sim.spaces.transitions_from_dataset`). One step (DESIGN.md §4):
+uses (:func:`~vdmadrl.sim.spaces.transitions_from_dataset`). One step:
 
 1. the levels become doses (mL);
 2. the *dynamics* map (state, doses) to the 9 signals at t+1 (clipped to the valid ranges of
@@ -271,7 +271,7 @@ class BatchedAnesthesiaEnv:
         return self.state_raw[:, _WEIGHT]
 
     def _transition(self, doses: np.ndarray, levels: np.ndarray) -> StepResult:
-        """DESIGN.md §4: doses -> dynamics -> the 9 signals at t+1; volumes add the doses;
+        """One step: doses -> dynamics -> the 9 signals at t+1; volumes add the doses;
         the reward is that of the new BIS; finished slots stay frozen."""
         active = self.active.copy()
         doses[~active] = 0.0

@@ -1,8 +1,8 @@
 """The patient model's features: the ONE place both the env and the offline dataset build
 the model's inputs and targets, and the state layout (indices into the 15-feature state).
 
-Patient-model features (DESIGN.md §4)
--------------------------------------
+Patient-model features
+----------------------
 A patient model maps ``X`` at step t to ``Y`` at step t+1, with pairs built inside each case
 only (and only across consecutive steps):
 

@@ -10,7 +10,7 @@ Defaults, and why:
 * ``min_samples_leaf=5`` (sklearn's default is 1): it keeps the model in memory. On 240k
   smooth synthetic rows a 100-tree forest is about 4 GB at leaf size 1 and about 0.65 GB at
   leaf size 5, with the same held-out R^2 (0.7896 vs 0.7894 at 10 trees; 6.3x fewer nodes);
-  see ``shared/reference/forest-inference.md``. Fewer nodes also make inference faster.
+  measured for this project, ``docs/references.md`` §F1. Fewer nodes also make inference faster.
 * ``max_features=1.0`` (all features per split, sklearn's regression default), ``bootstrap=True``,
   ``max_depth=None`` (leaf-5 trees stop at depth ~20 on their own).
 * ``target="delta"``: the forest learns the change of each signal from t (predictions are

@@ -32,7 +32,7 @@ class NominalPump:
     """What the TCI pump displays: CP and CE of nominal PK models on each patient's covariates.
 
     VitalDB's ``PPF20_CP/CE`` and ``RFTN20_CP/CE`` are the Orchestra's model predictions, not
-    measurements (``shared/reference/pkpd.md`` §4.12), so given the doses they follow exactly
+    measurements (``docs/references.md`` §P6), so given the doses they follow exactly
     from the covariates: :func:`vdmadrl.physiology.pk.pk_params` of ``ppf_model`` /
     ``rftn_model``, advanced 30 s with exact zero-order hold at the step's doses (mL -> mg or
     ug through the 20 mg/mL and 20 ug/mL syringes). The synthetic cohort's pumps display

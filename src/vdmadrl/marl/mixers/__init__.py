@@ -54,7 +54,8 @@ class _Registered(Mapping[str, type[Mixer]]):
 
 
 MIXERS: Mapping[str, type[Mixer]] = _Registered()
-"""Registry key -> mixer class (the DESIGN.md mixer names, plus any registered later)."""
+"""Registry key -> mixer class (the seven of :mod:`vdmadrl.marl.registry`, plus any registered
+later)."""
 
 
 def mixer_class(name: str) -> type[Mixer]:

@@ -16,9 +16,9 @@ Follows wjh720/QPLEX ``dmaq_general.py`` + ``dmaq_si_weight.py`` (``weighted_hea
    detached in the lambda term, so the agents learn only through ``sum_i Q_i'`` and the
    lambda network only through the weighted advantages.
 
-IGM holds by construction (``A_i' <= 0``, ``lambda_i > 0``): the per-agent argmax is a
-joint argmax. Matrix-game pitfall (marl.md 1.4 item 7): short full-batch runs can stall;
-noisy minibatches of 32 over ~1.5e4 updates find the optimum of the non-monotonic game.
+IGM holds by construction (``A_i' <= 0``, ``lambda_i > 0``): the per-agent argmax is a joint
+argmax. Matrix-game pitfall (measured, ``docs/references.md`` §M2): short full-batch runs can
+stall; noisy minibatches of 32 over ~1.5e4 updates find the optimum of the non-monotonic game.
 """
 
 from __future__ import annotations

@@ -10,8 +10,9 @@ Following oxwhirl/pymarl ``qtran.py`` (``QTranBase``, ``qtran_arch: coma_critic`
 The learner trains Q_jt by TD and the agents and V_jt only through the penalties
 ``L_opt + 0.1 L_nopt`` (:func:`vdmadrl.marl.losses.qtran_penalties`, Q_jt detached inside).
 The paper's ``qtran_paper`` arch (summed per-agent hidden encodings) needs the agents'
-hidden states and is not provided: marl.md 1.5 measured that it can stall on the additive
-fit, while the joint one-hot arch learns the exact payoff; with 2 agents the one-hot is tiny.
+hidden states and is not provided: measured, it can stall on the additive fit, while the joint
+one-hot arch learns the exact payoff (``docs/references.md`` §M2); with 2 agents the one-hot is
+tiny.
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ class VDNMixer(Mixer):
     """Value decomposition by summation; no parameters, ignores the state.
 
     Under uniform data VDN learns the least-squares additive fit
-    ``row_mean + col_mean - grand_mean`` of the targets (marl.md 1.1).
+    ``row_mean + col_mean - grand_mean`` of the targets (``docs/references.md`` §M2).
 
     Example:
         >>> VDNMixer(2, 3, 4)(torch.tensor([[1.0, 2.0]]), torch.zeros(1, 3))
