@@ -1,5 +1,5 @@
-"""Structure guards: no import cycle inside the package, and one source per fact (the 30-s
-step, the mixer names, the track units)."""
+"""Structure guards: no import cycle inside the package, one source per fact (the 30-s step,
+the mixer names, the track units), and no pointer to a file outside the repository."""
 
 from __future__ import annotations
 

@@ -2,19 +2,20 @@
 
 Modules (import them directly; nothing is imported or run here):
 
-* :mod:`~vdmadrl.marl.mixers`: ``MIXERS`` registry (vdn, qmix, cw_qmix, ow_qmix, qplex,
-  qtran, qatten), ``make_mixer``, the ``Mixer`` base class;
+* :mod:`~vdmadrl.marl.registry`: the mixer registry (key, class, label), torch-free;
+* :mod:`~vdmadrl.marl.mixers`: one file per mixer over the ``Mixer`` base, ``make_mixer``;
 * :mod:`~vdmadrl.marl.networks`: per-agent Q networks (state + own last action);
-* :mod:`~vdmadrl.marl.losses`: TD targets, WQMIX weights, QTRAN penalties, joint CQL;
-* :mod:`~vdmadrl.marl.learner`: ``Learner`` (a run's model) and ``td_loss``, the only TD
-  logic; ``update(batch)`` steps it through the learner core;
-* :mod:`~vdmadrl.marl.core`: ``StackedLearner``, the learner core of ``R >= 1`` runs (one
-  optimiser step with per-run clipping, targets, BCQ, persistence; on CPU or a GPU);
+* :mod:`~vdmadrl.marl.losses`: TD targets, WQMIX weights, QTRAN penalties, CQL, BCQ;
+* :mod:`~vdmadrl.marl.learner`: ``Learner`` (a run's model) and ``td_loss``, the only TD logic;
+* :mod:`~vdmadrl.marl.core`: ``StackedLearner``, one optimiser step for ``R >= 1`` runs;
 * :mod:`~vdmadrl.marl.buffer`: ``TransitionBatch``, ``ReplayBuffer``, ``TransitionSet``;
-* :mod:`~vdmadrl.marl.online` / :mod:`~vdmadrl.marl.offline`: the two training loops (for
-  ``R >= 1`` runs);
-* :mod:`~vdmadrl.marl.train`: ``run_training`` / ``run_training_stacked`` (files,
-  checkpoints, resume, the value check);
-* :mod:`~vdmadrl.marl.config`: the frozen configs; :mod:`~vdmadrl.marl.games`: matrix
-  games, the two-step game and a toy batched env with known answers.
+* :mod:`~vdmadrl.marl.online`: online training, the paper's Algorithm 1 on B cases at a time;
+* :mod:`~vdmadrl.marl.offline`: offline training from the recorded transitions;
+* :mod:`~vdmadrl.marl.recurrent`: GRU agents (``LearnerConfig.agent = "gru"``);
+* :mod:`~vdmadrl.marl.sequences`: chunked episode replay with burn-in for GRU agents;
+* :mod:`~vdmadrl.marl.train`: ``run_training`` and ``run_training_stacked``: files, resume;
+* :mod:`~vdmadrl.marl.value_check`: Q_tot at a case's start against the return it earns;
+* :mod:`~vdmadrl.marl.config`: the frozen ``TrainConfig`` and its parts, every default;
+* :mod:`~vdmadrl.marl.games`: matrix games, the two-step game, a toy batched env;
+* :mod:`~vdmadrl.marl.reference`: d3rlpy's single-agent learners over the joint action.
 """

@@ -16,11 +16,14 @@ share the learned patient model's errors:
   :func:`on_own_observations`: a run trained with extra agent inputs
   (:mod:`vdmadrl.sim.inputs`) acting on its own observations of the logged rows.
 
-Modules: :mod:`~vdmadrl.eval.ope.logged` (the data check, the target-policy adapter,
-:func:`joint_index`), :mod:`~vdmadrl.eval.ope.fitted_q` (FQE),
-:mod:`~vdmadrl.eval.ope.behaviour` (``mu``), :mod:`~vdmadrl.eval.ope.importance` (WIS, ESS);
-:mod:`~vdmadrl.eval.ope.estimates` (every policy of an evaluation on the logged test cases:
-``ope.csv``); this package re-exports their public names.
+Modules (this package re-exports their public names):
+
+* :mod:`~vdmadrl.eval.ope.logged`: the data check and the target-policy adapter;
+* :mod:`~vdmadrl.eval.ope.fitted_q`: FQE, with tree and tabular averagers;
+* :mod:`~vdmadrl.eval.ope.behaviour`: the behaviour model ``mu`` of the logged dose levels;
+* :mod:`~vdmadrl.eval.ope.importance`: per-decision WIS and the effective sample size;
+* :mod:`~vdmadrl.eval.ope.estimates`: every evaluated policy on the logged test cases (``ope.csv``);
+* :mod:`~vdmadrl.eval.ope.reporting`: the report's OPE section (not re-exported).
 
 Data: a :class:`vdmadrl.sim.spaces.Transitions` (or any object with its attributes
 ``state, actions, last_actions, reward, next_state, terminated, truncated, caseid, step``),

@@ -4,6 +4,18 @@
 :mod:`vdmadrl.marl.registry`, the torch-free list of keys and labels); :func:`make_mixer` is
 the only place a string becomes a mixer. Adding a mixer is one file here and one line in
 ``vdmadrl/marl/registry.py``; the parametrized tests pick it up.
+
+Modules:
+
+* :mod:`~vdmadrl.marl.mixers.base`: the ``Mixer`` contract (shape checks, capability flags);
+* :mod:`~vdmadrl.marl.mixers.vdn`: VDN, the sum;
+* :mod:`~vdmadrl.marl.mixers.qmix`: QMIX, a monotonic mixing network from hypernetworks;
+* :mod:`~vdmadrl.marl.mixers.wqmix`: Weighted QMIX, QMIX plus an unrestricted central Q*;
+* :mod:`~vdmadrl.marl.mixers.cw_qmix`: CW-QMIX (central weighting);
+* :mod:`~vdmadrl.marl.mixers.ow_qmix`: OW-QMIX (optimistic weighting);
+* :mod:`~vdmadrl.marl.mixers.qplex`: QPLEX, duplex dueling with attention weights;
+* :mod:`~vdmadrl.marl.mixers.qtran`: QTRAN-base with a joint one-hot Q_jt;
+* :mod:`~vdmadrl.marl.mixers.qatten`: Qatten, multi-head attention over agents.
 """
 
 from __future__ import annotations
