@@ -345,8 +345,8 @@ ROBUST_VARIANTS: dict[str, dict[str, Any]] = {
     "d3rlpy_dqn": {"reference": "dqn"},
 }
 """The ``robust`` preset's variants: the paper, each option of the robust-agent study alone,
-a combination per mode, and the d3rlpy references over the joint action (README, "Options
-for robust agents")."""
+a combination per mode, and the d3rlpy references over the joint action (``docs/options.md``,
+"Options for robust agents")."""
 
 
 PRESETS = ("smoke", "quick", "paper", "robust")

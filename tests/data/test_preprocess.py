@@ -167,7 +167,7 @@ def _bis_with_inf(v):
 
 def test_infinite_bis_values_are_set_to_missing_with_a_note():
     """Issue 25, item 10: 13 BIS values of +-inf are set to missing like out-of-range values
-    and, as the README promises for those, the case's notes say so (before: dropped without
+    and, as ``docs/options.md`` promises for those, the case's notes say so (before: dropped without
     a word). The case is kept."""
     out = process_case(_with_track("BIS/BIS", _bis_with_inf), parse_demographics(clinical_row(9)),
                        department="general")
