@@ -5,7 +5,8 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 # A CPU build of torch 2.13.0 must go in first: a loose `torch` requirement would pull a
-# CUDA build of several GB.
+# CUDA build of several GB. constraints.txt pins every other package to the versions that
+# made docs/ (README, "Development", says how to refresh it).
 TORCH  ?= torch==2.13.0
 DEMO   ?= demo
 PRESET ?= quick
@@ -17,10 +18,10 @@ XDIST  := -n $(TEST_WORKERS) --maxprocesses 4 --dist loadfile
 
 .PHONY: demo test test-all lint bench clean
 
-$(BIN)/.installed: pyproject.toml
+$(BIN)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet "$(TORCH)"
-	$(BIN)/python -m pip install --quiet -e ".[dev,ray]"
+	$(BIN)/python -m pip install --quiet -c constraints.txt "$(TORCH)"
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[dev,ray]"
 	touch $@
 
 demo: $(BIN)/.installed

@@ -141,3 +141,26 @@ def test_evaluate_a_folder_that_is_not_a_run(trained, tmp_path):
 def test_user_errors_cover_os_errors():
     assert issubclass(PermissionError, cli.USER_ERRORS) and issubclass(ValueError, cli.USER_ERRORS)
     assert not issubclass(ZeroDivisionError, cli.USER_ERRORS)
+
+
+def test_a_missing_d3rlpy_names_the_extra_before_any_work(tmp_path, monkeypatch):
+    """Without d3rlpy, a d3rlpy reference (train-reference, the robust preset's d3rlpy_*
+    variants) fails with one line naming the extra to install, and `reproduce --preset
+    robust` says so before it starts (not hours later, when the reference stage runs)."""
+    import sys
+
+    import vdmadrl.marl.reference as reference
+    import vdmadrl.pipeline as pipeline
+
+    monkeypatch.setitem(sys.modules, "d3rlpy", None)  # import d3rlpy -> ModuleNotFoundError
+    monkeypatch.setattr(reference, "_QUIETED", [])
+
+    def never(*args, **kwargs):
+        raise AssertionError("reproduce started without d3rlpy")
+
+    monkeypatch.setattr(pipeline, "reproduce", never)
+    with pytest.raises(ModuleNotFoundError, match=r"vdmadrl\[robust\]"):
+        reference.require_d3rlpy()
+    res = CliRunner().invoke(app, ["reproduce", "--preset", "robust", "--out", str(tmp_path / "r")])
+    line = _one_line_error(res)
+    assert "pip install 'vdmadrl[robust]'" in line and "d3rlpy" in line

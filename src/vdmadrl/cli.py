@@ -5,8 +5,9 @@ frozen config dataclasses.
 
 Errors: every command runs inside :func:`_user_errors`. Bad input (a wrong option value, a
 missing, unreadable or damaged file, an output that cannot be written: ``ValueError`` and
-``OSError``) ends with one line ``error: <message>`` and exit status 2, the status click
-gives a malformed command line. Anything else is a bug: one line ``error: <type>: <message>``
+``OSError``; an optional extra not installed: ``ModuleNotFoundError``, naming the extra)
+ends with one line ``error: <message>`` and exit status 2, the status click gives a
+malformed command line. Anything else is a bug: one line ``error: <type>: <message>``
 with a pointer to ``--verbose``, and exit status 1. ``--verbose`` prints the traceback too.
 """
 
@@ -146,8 +147,9 @@ def _progress(desc: str, unit: str = "case"):
         bar.close()
 
 
-USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError)
-"""Exceptions that mean bad input or an unusable path (exit status 2); the rest are bugs (1)."""
+USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError, ModuleNotFoundError)
+"""Exceptions that mean bad input, an unusable path or an optional extra not installed (the
+message names it) (exit status 2); the rest are bugs (1)."""
 
 
 def _one_line(exc: BaseException) -> str:
@@ -586,6 +588,10 @@ def reproduce_cmd(
     check_writable(out, folder=True)
     depts = None if departments is None else tuple(d.strip() for d in departments.split(",") if d.strip())
     cfg = resolve(preset, seed=seed, jobs=jobs, executor=executor, departments=depts, settings=set_)
+    if any(v.get("reference") for v in cfg.variants.values()):  # before hours of other stages
+        from vdmadrl.marl.reference import require_d3rlpy
+
+        require_d3rlpy()
     bars: dict[str, _Bar] = {}
 
     def progress(stage: str, done: float, total: int, resumed: float | None = None) -> None:

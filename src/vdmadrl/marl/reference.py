@@ -54,6 +54,7 @@ from vdmadrl.io import atomic_path, damaged, load_torch, read_json, write_json, 
 
 __all__ = [
     "ALGOS",
+    "D3RLPY_MISSING",
     "ReferenceConfig",
     "ReferencePolicy",
     "fit_reference",
@@ -62,6 +63,7 @@ __all__ = [
     "joint_levels",
     "mdp_dataset",
     "reference_observation",
+    "require_d3rlpy",
     "run_policy",
     "train_reference",
 ]
@@ -224,22 +226,39 @@ def mdp_dataset(transitions: Any, n_levels: int) -> Any:
 # ---------------------------------------------------------------------------------------------
 
 
+D3RLPY_MISSING = ("the d3rlpy references (train-reference, the robust preset's d3rlpy_* "
+                  "variants) need d3rlpy, an optional extra: pip install 'vdmadrl[robust]' "
+                  "(in a clone: pip install -c constraints.txt -e '.[robust]')")
+"""The error of a d3rlpy reference where d3rlpy is not installed: which extra brings it."""
+
+
 def _d3rlpy() -> Any:
     """``import d3rlpy``, quiet: without the notice its ``gym`` dependency prints on stderr,
     and with d3rlpy's structlog console messages (which it configures at import) below
-    WARNING dropped."""
-    if not _QUIETED:
-        import logging
+    WARNING dropped. Not installed: ``ModuleNotFoundError`` naming the extra to install."""
+    try:
+        if not _QUIETED:
+            import logging
 
-        with contextlib.redirect_stderr(io.StringIO()):
-            import d3rlpy
-        import structlog
+            with contextlib.redirect_stderr(io.StringIO()):
+                import d3rlpy
+            import structlog
 
-        structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
-        _QUIETED.append(True)
-    import d3rlpy
-
+            structlog.configure(
+                wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
+            _QUIETED.append(True)
+        import d3rlpy
+    except ModuleNotFoundError as exc:
+        if exc.name != "d3rlpy":
+            raise
+        raise ModuleNotFoundError(D3RLPY_MISSING, name="d3rlpy") from None
     return d3rlpy
+
+
+def require_d3rlpy() -> None:
+    """Check that d3rlpy imports (``ModuleNotFoundError`` naming the extra otherwise), before
+    work that would reach a d3rlpy reference only hours later."""
+    _d3rlpy()
 
 
 _QUIETED: list[bool] = []
