@@ -46,7 +46,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 from sklearn.base import BaseEstimator
-from sklearn.utils.validation import check_is_fitted
+from sklearn.utils.validation import check_array, check_is_fitted
 
 from vdmadrl.signals import NEXT_STATE
 from vdmadrl.sim.features import NEXT_STATE_IN_STATE, FeatureSet, Pairs, make_windows
@@ -117,14 +117,12 @@ class PatientModel(BaseEstimator):
         """Fit on ``X`` (N, F) or (N, W, F) and ``Y`` (N, 9); returns ``self``. ``groups``:
         (N,) case ids, for the models that hold out cases (``uses_groups``)."""
         fs = self._feature_set()
-        X = self._check_X(X, fs)
+        X = self._check_X(X, fs, min_rows=2)
         Y = np.asarray(Y, dtype=np.float64)
         if Y.ndim != 2 or Y.shape[1] != fs.n_outputs:
             raise ValueError(f"Y must have shape (N, {fs.n_outputs}), got {Y.shape}")
         if len(Y) != len(X):
             raise ValueError(f"X has {len(X)} rows but Y has {len(Y)}")
-        if len(X) < 2:
-            raise ValueError("need at least 2 training rows")
         if not np.isfinite(Y).all():
             raise ValueError("Y contains NaN or infinite values; build pairs with make_pairs")
         if groups is not None and np.shape(groups) != (len(X),):
@@ -161,8 +159,20 @@ class PatientModel(BaseEstimator):
 
     # ---- input handling -------------------------------------------------------------------
 
-    def _check_X(self, X: np.ndarray, fs: FeatureSet) -> np.ndarray:
-        X = np.asarray(X, dtype=np.float32)
+    def _check_X(self, X: np.ndarray, fs: FeatureSet, *, min_rows: int | None = None
+                 ) -> np.ndarray:
+        """``X`` as float32 (N, F) or (N, W, F) of feature set ``fs``, all finite.
+
+        With ``min_rows`` (``fit``), scikit-learn's ``check_array`` runs first, so sparse,
+        complex or non-numeric input, fewer than ``min_rows`` rows and no columns fail with
+        its usual messages; without (``predict`` and ``advance``, the env's hot path, where
+        ``check_array`` costs ~20x a plain conversion) X is converted as it is.
+        """
+        if min_rows is None:
+            X = np.asarray(X, dtype=np.float32)
+        else:
+            X = check_array(X, dtype=np.float32, allow_nd=True, ensure_min_samples=min_rows,
+                            ensure_all_finite=False, estimator=self)
         if X.ndim not in (2, 3) or X.shape[-1] != fs.n_inputs:
             raise ValueError(
                 f"{type(self).__name__} expects X of shape (N, {fs.n_inputs}) or "
