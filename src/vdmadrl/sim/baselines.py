@@ -358,6 +358,23 @@ class _SequencePatientModel(PatientModel):
         return _build_network(self.kind, fs.n_inputs, fs.n_outputs, self.window, self.hidden,
                               self.n_layers, self.n_heads, self.dropout)
 
+    # The network's class is local to _build_network (torch is imported on first use), so
+    # pickle cannot name it: a pickle carries its weights and unpickling rebuilds it.
+    def __getstate__(self) -> dict[str, Any]:
+        state = super().__getstate__()
+        if "network_" in state:
+            state = {**state, "network_": self.network_.state_dict()}
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        weights = state.get("network_")
+        super().__setstate__(state)
+        if weights is not None:
+            net = self._network()
+            net.load_state_dict(weights, strict=True)
+            net.eval()
+            self.network_ = net
+
     def _fit(self, X: np.ndarray, Y: np.ndarray, groups: np.ndarray | None = None) -> None:
         import torch
 
