@@ -4,6 +4,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+from simkit import FAST
 from sklearn.base import clone
 from sklearn.metrics import r2_score
 
@@ -15,17 +16,6 @@ from vdmadrl.sim.io import load_model, save_model
 from vdmadrl.sim.registry import MODEL_NAMES, make_model, model_class
 
 torch.set_num_threads(1)
-
-FAST = {
-    "rf": dict(n_estimators=5),
-    "gbr": dict(n_estimators=10, max_train_rows=1500),
-    "xgb": dict(n_estimators=10),
-    "svr": dict(max_train_rows=400),
-    "gru": dict(epochs=1, window=4, hidden=16, max_train_rows=1500),
-    "transformer": dict(epochs=1, window=4, hidden=16, n_layers=1, max_train_rows=1500),
-    "gru_trans": dict(epochs=1, window=4, hidden=16, n_layers=1, max_train_rows=1500),
-    "pkpd": dict(),
-}
 
 
 @pytest.fixture(scope="module")
