@@ -3,12 +3,16 @@ acting, tau = 0 as no filter, the behaviour model's fit, persistence."""
 
 from __future__ import annotations
 
+from functools import partial
+
+import marlkit
 import numpy as np
 import pytest
 import torch
+from marlkit import one_step_batch, random_batch
 
 from vdmadrl.marl.buffer import TransitionBatch
-from vdmadrl.marl.config import LearnerConfig, OfflineConfig, TrainConfig
+from vdmadrl.marl.config import OfflineConfig, TrainConfig
 from vdmadrl.marl.learner import Learner
 from vdmadrl.marl.mixers import MIXERS
 from vdmadrl.marl.train import run_training
@@ -16,12 +20,9 @@ from vdmadrl.marl.train import run_training
 NAMES = sorted(MIXERS)
 
 
-def small(mixer: str, **kw) -> LearnerConfig:
-    kw.setdefault("agent_hidden", (16,))
-    kw.setdefault("bcq_hidden", (16,))
-    if "w_qmix" in mixer:
-        kw.setdefault("mixer_kwargs", {"central_embed_dim": 16})
-    return LearnerConfig(mixer=mixer, **kw)
+# the learners here: a 16-wide behaviour model, and WQMIX's central Q 16 wide
+small = partial(marlkit.small, bcq_hidden=(16,),
+                widths={"cw_qmix": {"central_embed_dim": 16}, "ow_qmix": {"central_embed_dim": 16}})
 
 
 def set_constant(net, values: list[list[float]]) -> None:
@@ -30,22 +31,6 @@ def set_constant(net, values: list[list[float]]) -> None:
     with torch.no_grad():
         last.weight.zero_()
         last.bias.copy_(torch.tensor(values).unsqueeze(1))
-
-
-def one_step_batch(b: int = 1) -> TransitionBatch:
-    return TransitionBatch.from_numpy(
-        state=np.zeros((b, 3)), actions=np.zeros((b, 2)), last_actions=np.full((b, 2), -1),
-        reward=np.zeros(b), next_state=np.zeros((b, 3)), terminated=np.zeros(b, bool),
-        truncated=np.zeros(b, bool))
-
-
-def random_batch(seed: int, b: int = 16, s: int = 3, n: int = 2, k: int = 3) -> TransitionBatch:
-    rng = np.random.default_rng(seed)
-    return TransitionBatch.from_numpy(
-        state=rng.standard_normal((b, s)), actions=rng.integers(0, k, (b, n)),
-        last_actions=rng.integers(-1, k, (b, n)), reward=rng.standard_normal(b),
-        next_state=rng.standard_normal((b, s)), terminated=rng.random(b) < 0.2,
-        truncated=rng.random(b) < 0.2)
 
 
 # Online Q per agent [0, 1, 5]: level 2 is the argmax. Behaviour logits [0, 0, -10]:

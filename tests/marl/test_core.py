@@ -14,11 +14,14 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+from functools import partial
 from types import SimpleNamespace
 
+import marlkit
 import numpy as np
 import pytest
 import torch
+from marlkit import random_batch
 
 from vdmadrl.marl.buffer import TransitionBatch
 from vdmadrl.marl.config import LearnerConfig, OfflineConfig, OnlineConfig, TrainConfig
@@ -40,11 +43,8 @@ class Interrupt(Exception):
     pass
 
 
-def small(mixer: str, **kw) -> LearnerConfig:
-    kw.setdefault("agent_hidden", (16,))
-    kw.setdefault("target_update_interval", 7)
-    kw.setdefault("mixer_kwargs", SMALL.get(mixer, {}))
-    return LearnerConfig(mixer=mixer, **kw)
+# the learners here: the narrow mixers of SMALL, a hard target copy every 7 updates
+small = partial(marlkit.small, widths=SMALL, target_update_interval=7)
 
 
 def close(a: dict[str, float], b: dict[str, float]) -> bool:
@@ -149,11 +149,7 @@ def test_a_run_that_sits_out_keeps_its_own_optimizer_step():
     rng = np.random.default_rng(0)
 
     def batch() -> TransitionBatch:
-        return TransitionBatch.from_numpy(
-            state=rng.standard_normal((8, 3)), actions=rng.integers(0, 3, (8, 2)),
-            last_actions=rng.integers(-1, 3, (8, 2)), reward=rng.standard_normal(8),
-            next_state=rng.standard_normal((8, 3)), terminated=rng.random(8) < 0.2,
-            truncated=np.zeros(8, bool))
+        return random_batch(rng, 8, truncated=None)
 
     stacked = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[0, 1])
     alone = [Learner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seed=s) for s in (0, 1)]
@@ -174,12 +170,7 @@ def test_a_run_that_sits_out_keeps_its_own_optimizer_step():
 def test_learner_round_trip_through_the_stack(tmp_path):
     """learner(r) / load_run(r) carry parameters, targets, Adam state and counters."""
     cfg = small("qtran")
-    rng = np.random.default_rng(1)
-    b = TransitionBatch.from_numpy(
-        state=rng.standard_normal((8, 3)), actions=rng.integers(0, 3, (8, 2)),
-        last_actions=rng.integers(-1, 3, (8, 2)), reward=rng.standard_normal(8),
-        next_state=rng.standard_normal((8, 3)), terminated=np.zeros(8, bool),
-        truncated=np.zeros(8, bool))
+    b = random_batch(1, 8, terminated=None, truncated=None)
     st = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[5, 6])
     for _ in range(4):
         st.update([b, b])
@@ -252,12 +243,7 @@ def test_stacked_bcq_round_trip(tmp_path):
     """A stacked BCQ run saved as a Learner and loaded into another stack carries its
     behaviour model, its Adam state and step count; both continue alike."""
     cfg = small("qmix", bcq_threshold=0.3, bcq_hidden=(16,))
-    rng = np.random.default_rng(1)
-    b = TransitionBatch.from_numpy(
-        state=rng.standard_normal((8, 3)), actions=rng.integers(0, 3, (8, 2)),
-        last_actions=rng.integers(-1, 3, (8, 2)), reward=rng.standard_normal(8),
-        next_state=rng.standard_normal((8, 3)), terminated=np.zeros(8, bool),
-        truncated=np.zeros(8, bool))
+    b = random_batch(1, 8, terminated=None, truncated=None)
     st = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[5, 6])
     for _ in range(4):
         st.update([b, b])

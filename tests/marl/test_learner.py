@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from marlkit import one_step_batch, random_batch, small
 
 from vdmadrl.marl.buffer import TransitionBatch
 from vdmadrl.marl.config import LearnerConfig
@@ -13,20 +14,6 @@ from vdmadrl.marl.learner import Learner
 from vdmadrl.marl.mixers import MIXERS
 
 NAMES = sorted(MIXERS)
-
-
-def small(mixer: str, **kw) -> LearnerConfig:
-    kw.setdefault("agent_hidden", (16,))
-    return LearnerConfig(mixer=mixer, **kw)
-
-
-def random_batch(seed: int, b: int = 16, s: int = 3, n: int = 2, k: int = 3) -> TransitionBatch:
-    rng = np.random.default_rng(seed)
-    return TransitionBatch.from_numpy(
-        state=rng.standard_normal((b, s)), actions=rng.integers(0, k, (b, n)),
-        last_actions=rng.integers(-1, k, (b, n)), reward=rng.standard_normal(b),
-        next_state=rng.standard_normal((b, s)), terminated=rng.random(b) < 0.2,
-        truncated=rng.random(b) < 0.2)
 
 
 def set_constant_q(net, values: list[list[float]]) -> None:
@@ -38,10 +25,7 @@ def set_constant_q(net, values: list[list[float]]) -> None:
 
 
 def test_double_q_selects_with_online_and_evaluates_with_target():
-    batch = TransitionBatch.from_numpy(
-        state=np.zeros((1, 3)), actions=np.zeros((1, 2)), last_actions=np.full((1, 2), -1),
-        reward=np.zeros(1), next_state=np.zeros((1, 3)), terminated=np.zeros(1, bool),
-        truncated=np.zeros(1, bool))
+    batch = one_step_batch()
     results = {}
     for double_q in (True, False):
         lr = Learner(n_agents=2, n_actions=3, state_dim=3,
@@ -55,10 +39,7 @@ def test_double_q_selects_with_online_and_evaluates_with_target():
 
 @pytest.mark.parametrize("terminated", [True, False])
 def test_truncated_bootstraps_terminated_does_not(terminated):
-    batch = TransitionBatch.from_numpy(
-        state=np.zeros((1, 3)), actions=np.zeros((1, 2)), last_actions=np.full((1, 2), -1),
-        reward=np.ones(1), next_state=np.zeros((1, 3)), terminated=np.array([terminated]),
-        truncated=np.array([not terminated]))
+    batch = one_step_batch(reward=1.0, terminated=terminated, truncated=not terminated)
     lr = Learner(n_agents=2, n_actions=3, state_dim=3, config=small("vdn", gamma=0.5), seed=0)
     set_constant_q(lr.target_agents, [[2.0, 2.0, 2.0], [2.0, 2.0, 2.0]])
     y = lr.update(batch)["target_mean"]
