@@ -11,23 +11,15 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from trainkit import train_config
 
-def _config(agent: str = "gru", *, features: tuple[str, ...] = (), **env):
-    from vdmadrl.marl.config import (
-        InputsConfig,
-        LearnerConfig,
-        OfflineConfig,
-        OnlineConfig,
-        TrainConfig,
-        TrainEnvConfig,
-    )
 
-    return TrainConfig(tensorboard=False, value_check_every=3, value_check_cases=2,
-                       env=TrainEnvConfig(**env), inputs=InputsConfig(features=features),
-                       learner=LearnerConfig(agent=agent, agent_hidden=(8,), rnn_hidden=8,
-                                             sequence_length=6, burn_in=2),
-                       offline=OfflineConfig(n_updates=6, batch_size=4),
-                       online=OnlineConfig(batch_size=4, updates_per_case=1, learning_starts=8))
+def _config(agent: str = "gru", **kw):
+    return train_config(value_check=True, learner={"agent": agent, "rnn_hidden": 8,
+                                                   "sequence_length": 6, "burn_in": 2},
+                        offline={"n_updates": 6, "batch_size": 4},
+                        online={"batch_size": 4, "updates_per_case": 1, "learning_starts": 8},
+                        **kw)
 
 
 def _train(data, sim_dir, out, mode, config, *, seed=0, **kw):

@@ -6,25 +6,17 @@ from __future__ import annotations
 
 import csv
 import json
+from functools import partial
 
 import numpy as np
 import pytest
 
+from trainkit import train_config
 
-def _config(**env):
-    from vdmadrl.marl.config import (
-        LearnerConfig,
-        OfflineConfig,
-        OnlineConfig,
-        TrainConfig,
-        TrainEnvConfig,
-    )
-
-    return TrainConfig(tensorboard=False, env=TrainEnvConfig(**env),
-                       learner=LearnerConfig(agent_hidden=(8,), target_update_interval=5),
-                       offline=OfflineConfig(n_updates=40, batch_size=8),
-                       online=OnlineConfig(n_epochs=2, batch_size=8, updates_per_case=3,
-                                           learning_starts=8))
+_config = partial(train_config, learner={"target_update_interval": 5},
+                  offline={"n_updates": 40, "batch_size": 8},
+                  online={"n_epochs": 2, "batch_size": 8, "updates_per_case": 3,
+                          "learning_starts": 8})
 
 
 def _rows(path) -> list[dict[str, str]]:

@@ -4,24 +4,14 @@ check: the run's own levels are saved and read back by the evaluation's agents."
 from __future__ import annotations
 
 import csv
+from functools import partial
 
 import numpy as np
 
+from trainkit import train_config
 
-def _config(**env):
-    from vdmadrl.marl.config import (
-        LearnerConfig,
-        OfflineConfig,
-        OnlineConfig,
-        TrainConfig,
-        TrainEnvConfig,
-    )
-
-    return TrainConfig(tensorboard=False, value_check_every=3, value_check_cases=2,
-                       env=TrainEnvConfig(**env),
-                       learner=LearnerConfig(agent_hidden=(8,)),
-                       offline=OfflineConfig(n_updates=6, batch_size=8),
-                       online=OnlineConfig(batch_size=8, updates_per_case=1, learning_starts=8))
+_config = partial(train_config, value_check=True, offline={"n_updates": 6, "batch_size": 8},
+                  online={"batch_size": 8, "updates_per_case": 1, "learning_starts": 8})
 
 
 def test_offline_run_with_per_kg_levels_saves_them_and_checks_its_value(tmp_path, data_and_sim):
