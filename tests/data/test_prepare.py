@@ -125,18 +125,22 @@ def source(tmp_path_factory):
     return root
 
 
-@pytest.fixture(scope="module")
-def small_source(source, tmp_path_factory):
-    """Cases 1, 4, 12 and 18 only (links to the same files), for the option tests."""
+def _cases_of(source, root, ids: list[int]):
+    """A source folder ``root`` with only the cases ``ids`` of ``source``: links to their
+    files and their rows of the clinical table."""
     import pandas as pd
 
-    root = tmp_path_factory.mktemp("vitaldb_small")
-    ids = [1, 4, 12, 18]
     for cid in ids:
         (root / f"{cid}.vital").symlink_to(source / f"{cid}.vital")
     table = pd.read_csv(source / "cases.csv")
     table[table.caseid.isin(ids)].to_csv(root / "cases.csv", index=False)
     return root
+
+
+@pytest.fixture(scope="module")
+def small_source(source, tmp_path_factory):
+    """Cases 1, 4, 12 and 18 only (links to the same files), for the option tests."""
+    return _cases_of(source, tmp_path_factory.mktemp("vitaldb_small"), [1, 4, 12, 18])
 
 
 @pytest.fixture(scope="module")
@@ -231,15 +235,7 @@ def test_missing_source_folder_is_a_clear_error(tmp_path):
 @pytest.fixture(scope="module")
 def truncated_source(source, tmp_path_factory):
     """Case 1 whole and cases 23-25 cut to 99%, 99.5% and 97% of their bytes."""
-    import pandas as pd
-
-    root = tmp_path_factory.mktemp("vitaldb_truncated")
-    ids = [1, 23, 24, 25]
-    for cid in ids:
-        (root / f"{cid}.vital").symlink_to(source / f"{cid}.vital")
-    table = pd.read_csv(source / "cases.csv")
-    table[table.caseid.isin(ids)].to_csv(root / "cases.csv", index=False)
-    return root
+    return _cases_of(source, tmp_path_factory.mktemp("vitaldb_truncated"), [1, 23, 24, 25])
 
 
 def test_truncated_files_are_dropped_as_truncated_by_default(truncated_source):

@@ -174,6 +174,16 @@ def test_pid_ratio_from_dataset(tiny_df):
         PIDConfig(kp=0.0)
 
 
+def _encoded_states(env, g) -> np.ndarray:
+    """(T, 15) the encoded states of one case's rollout rows ``g`` (in step order), as the
+    env builds them: the case's covariates, the recorded signals, and the infused volumes
+    on top of the case's initial ones."""
+    return env.encoder.transform(np.column_stack([
+        np.tile(env.cases.initial_state[0, :4], (len(g), 1)),
+        g[["bis", "mbp", "hr", "bt", "rr", "ppf_cp", "ppf_ce", "rftn_cp", "rftn_ce"]].to_numpy(),
+        g[["ppf_vol", "rftn_vol"]].to_numpy() + env.cases.initial_state[0, 13:]]))
+
+
 def test_greedy_agents_and_from_run(fake_env, tmp_path):
     torch = pytest.importorskip("torch")
     torch.set_num_threads(1)
@@ -187,10 +197,7 @@ def test_greedy_agents_and_from_run(fake_env, tmp_path):
     f = rollout(pol, fake_env, fake_env.cases.caseid[:2])
     # the actions are the learner's greedy actions on the encoded state and previous action
     g = f[f["caseid"] == fake_env.cases.caseid[0]].sort_values("step")
-    st = fake_env.encoder.transform(np.column_stack([
-        np.tile(fake_env.cases.initial_state[0, :4], (len(g), 1)),
-        g[["bis", "mbp", "hr", "bt", "rr", "ppf_cp", "ppf_ce", "rftn_cp", "rftn_ce"]].to_numpy(),
-        g[["ppf_vol", "rftn_vol"]].to_numpy() + fake_env.cases.initial_state[0, 13:]]))
+    st = _encoded_states(fake_env, g)
     prev = np.full(2, NO_PREVIOUS_ACTION)                 # the env's, as in training
     for k in range(len(g) - 1):
         a = lr.greedy_actions(torch.from_numpy(st[k:k + 1]), torch.from_numpy(prev[None])).numpy()[0]
@@ -235,10 +242,7 @@ def test_gru_run_loads_and_carries_its_hidden_state(fake_env, tiny_df, tmp_path)
     assert isinstance(lr, RecurrentLearner) and pol.meta.name == "vdn/offline/seed3"
     f = rollout(pol, fake_env, fake_env.cases.caseid[:2])
     g = f[f["caseid"] == fake_env.cases.caseid[0]].sort_values("step")
-    st = fake_env.encoder.transform(np.column_stack([
-        np.tile(fake_env.cases.initial_state[0, :4], (len(g), 1)),
-        g[["bis", "mbp", "hr", "bt", "rr", "ppf_cp", "ppf_ce", "rftn_cp", "rftn_ce"]].to_numpy(),
-        g[["ppf_vol", "rftn_vol"]].to_numpy() + fake_env.cases.initial_state[0, 13:]]))
+    st = _encoded_states(fake_env, g)
     prev, hidden = np.full(2, NO_PREVIOUS_ACTION), lr.initial_hidden(1)
     for k in range(len(g) - 1):
         s, la = torch.from_numpy(st[k:k + 1]), torch.from_numpy(prev[None])
