@@ -15,6 +15,7 @@ training loop decides the randomness and can save it.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -43,6 +44,8 @@ class TransitionBatch:
         discount: ``(B,)`` float32, the factor of the bootstrap: ``gamma**h`` for an
             ``h``-step transition (:func:`n_step_transitions`); None: one-step transitions,
             whose factor is the learner's ``gamma``.
+        weight: ``(B,)`` float32, prioritized replay's importance-sampling weights
+            (:class:`ReplayBuffer` with ``priority_alpha > 0``); None: uniform replay.
     """
 
     state: torch.Tensor
@@ -54,6 +57,7 @@ class TransitionBatch:
     truncated: torch.Tensor
     mask: torch.Tensor | None = None
     discount: torch.Tensor | None = None
+    weight: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         if self.state.ndim != 2:
@@ -64,7 +68,7 @@ class TransitionBatch:
         n = self.actions.shape[1]
         expect = {"state": (b, s), "actions": (b, n), "last_actions": (b, n), "reward": (b,),
                   "next_state": (b, s), "terminated": (b,), "truncated": (b,)}
-        for name in ("mask", "discount"):
+        for name in ("mask", "discount", "weight"):
             if getattr(self, name) is not None:
                 expect[name] = (b,)
         for name, shape in expect.items():
@@ -80,8 +84,10 @@ class TransitionBatch:
         for name in ("state", "reward", "next_state"):
             if not getattr(self, name).is_floating_point():
                 raise ValueError(f"{name} must be floating point, got {getattr(self, name).dtype}")
-        if self.discount is not None and not self.discount.is_floating_point():
-            raise ValueError(f"discount must be floating point, got {self.discount.dtype}")
+        for name in ("discount", "weight"):
+            t = getattr(self, name)
+            if t is not None and not t.is_floating_point():
+                raise ValueError(f"{name} must be floating point, got {t.dtype}")
 
     def __len__(self) -> int:
         return int(self.state.shape[0])
@@ -353,15 +359,33 @@ class ReplayBuffer:
         capacity: maximum number of transitions (the oldest are overwritten).
         state_dim: S.
         n_agents: N.
+        priority_alpha: 0 (default): uniform sampling. ``> 0``: prioritized replay
+            (proportional variant, Schaul et al. 2016, "Prioritized experience replay",
+            ICLR): transition ``i`` is drawn with probability ``P(i) = p_i^alpha / sum_j
+            p_j^alpha``, ``p_i = |delta_i| + priority_eps`` its last TD error (a new one gets
+            the largest priority so far), and each sampled one carries the importance weight
+            ``w_i = (n P(i))^-beta / max_batch w`` (``TransitionBatch.weight``).
+        priority_beta: the importance weights' exponent (1: fully corrected).
+        priority_eps: added to ``|delta|``, so that no transition's chance is 0.
     """
 
     needs_episode = False
     """Whether ``add`` takes each row's episode (the online rounds pass it where True)."""
 
-    def __init__(self, capacity: int, state_dim: int, n_agents: int):
+    def __init__(self, capacity: int, state_dim: int, n_agents: int, *,
+                 priority_alpha: float = 0.0, priority_beta: float = 0.4,
+                 priority_eps: float = 1e-3):
         if capacity < 1 or state_dim < 1 or n_agents < 1:
             raise ValueError("capacity, state_dim and n_agents must be >= 1")
+        if not (priority_alpha >= 0 and 0 <= priority_beta <= 1 and priority_eps > 0):
+            raise ValueError(f"need priority_alpha >= 0, priority_beta in [0, 1] and "
+                             f"priority_eps > 0, got {priority_alpha}, {priority_beta}, "
+                             f"{priority_eps}")
         self.capacity, self.state_dim, self.n_agents = capacity, state_dim, n_agents
+        self.alpha, self.beta, self.eps = float(priority_alpha), float(priority_beta), float(priority_eps)
+        self._priority = np.zeros(capacity) if self.alpha > 0 else None
+        self._max_priority = 1.0
+        self._last_idx: np.ndarray | None = None
         self._arrays = {
             "state": np.zeros((capacity, state_dim), np.float32),
             "actions": np.zeros((capacity, n_agents), np.int64),
@@ -383,32 +407,74 @@ class ReplayBuffer:
         """Append a block of ``M`` transitions (arrays with leading dimension M)."""
         rows = _validate_arrays(state, actions, last_actions, reward, next_state, terminated,
                                 truncated)
-        m = rows["state"].shape[0]
         if rows["state"].shape[1] != self.state_dim or rows["actions"].shape[1] != self.n_agents:
             raise ValueError(f"expected state (M, {self.state_dim}) and actions (M, {self.n_agents})"
                              f", got {rows['state'].shape} and {rows['actions'].shape}")
+        self._put(rows)
+
+    def _put(self, rows: dict[str, np.ndarray]) -> None:
+        """Store ``rows`` (the buffer's fields, ``(M, ...)``) at the ring's head."""
+        m = len(rows["reward"])
         if m > self.capacity:
             rows = {k: v[-self.capacity:] for k, v in rows.items()}
             m = self.capacity
         idx = (self._next + np.arange(m)) % self.capacity
-        for k in _FIELDS:
-            self._arrays[k][idx] = rows[k]
+        for k, v in rows.items():
+            self._arrays[k][idx] = v
+        if self._priority is not None:
+            self._priority[idx] = self._max_priority
         self._next = int((self._next + m) % self.capacity)
         self._size = min(self._size + m, self.capacity)
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> TransitionBatch:
-        """``batch_size`` stored transitions drawn uniformly with replacement."""
+        """``batch_size`` stored transitions drawn with replacement: uniformly, or (with
+        ``priority_alpha > 0``) by priority, with their importance weights."""
         if self._size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        return _batch(self._arrays, rng.integers(0, self._size, size=batch_size))
+        if self._priority is None:
+            return _batch(self._arrays, rng.integers(0, self._size, size=batch_size))
+        prob = self.probabilities()
+        idx = np.minimum(np.searchsorted(np.cumsum(prob), rng.random(batch_size) * prob.sum(),
+                                         side="right"), self._size - 1)
+        w = (self._size * prob[idx]) ** -self.beta
+        self._last_idx = idx
+        batch = _batch(self._arrays, idx)
+        return dataclasses.replace(batch, weight=torch.from_numpy((w / w.max()).astype(np.float32)))
+
+    def probabilities(self) -> np.ndarray:
+        """``(n,)`` each stored transition's chance of being drawn, ``p_i^alpha / sum_j
+        p_j^alpha`` (uniform without priorities)."""
+        if self._priority is None:
+            return np.full(self._size, 1.0 / self._size)
+        p = self._priority[:self._size] ** self.alpha
+        return p / p.sum()
+
+    def update_priorities(self, td_abs: np.ndarray) -> None:
+        """Set the priorities of the transitions of the last :meth:`sample` to ``|delta| +
+        priority_eps`` (a transition drawn twice keeps its last value)."""
+        if self._priority is None:
+            raise ValueError("this buffer has no priorities (priority_alpha = 0)")
+        if self._last_idx is None:
+            raise ValueError("update_priorities needs a sample first")
+        d = np.abs(np.asarray(td_abs, dtype=np.float64)).reshape(-1)
+        if d.shape != self._last_idx.shape:
+            raise ValueError(f"td_abs must be ({len(self._last_idx)},), got {d.shape}")
+        p = d + self.eps
+        self._priority[self._last_idx] = p
+        self._max_priority = max(self._max_priority, float(p.max()))
+        self._last_idx = None
 
     def state_dict(self) -> dict[str, Any]:
         """Contents as tensors + counters (for ``torch.save``; loads with weights_only=True)."""
         n = self._size
-        return {"capacity": self.capacity, "next": self._next, "size": n,
-                **{k: torch.from_numpy(self._arrays[k][:n].copy()) for k in _FIELDS}}
+        out = {"capacity": self.capacity, "next": self._next, "size": n,
+               **{k: torch.from_numpy(self._arrays[k][:n].copy()) for k in _FIELDS}}
+        if self._priority is not None:
+            out.update(priority=torch.from_numpy(self._priority[:n].copy()),
+                       max_priority=self._max_priority)
+        return out
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if state["capacity"] != self.capacity:
@@ -422,6 +488,11 @@ class ReplayBuffer:
                                  f"(n,) + {self._arrays[k].shape[1:]}")
             self._arrays[k][:n] = v
         self._size, self._next = n, int(state["next"])
+        if self._priority is not None:
+            if "priority" not in state:
+                raise ValueError("the saved buffer has no priorities; this one samples by them")
+            self._priority[:n] = state["priority"].numpy()
+            self._max_priority = float(state["max_priority"])
 
 
 class NStepReplayBuffer(ReplayBuffer):
@@ -440,8 +511,9 @@ class NStepReplayBuffer(ReplayBuffer):
 
     needs_episode = True
 
-    def __init__(self, capacity: int, state_dim: int, n_agents: int, *, n: int, gamma: float):
-        super().__init__(capacity, state_dim, n_agents)
+    def __init__(self, capacity: int, state_dim: int, n_agents: int, *, n: int, gamma: float,
+                 **priorities: float):
+        super().__init__(capacity, state_dim, n_agents, **priorities)
         if n < 2:
             raise ValueError(f"n must be >= 2 (n = 1: ReplayBuffer), got {n}")
         self.n, self.gamma = int(n), float(gamma)
@@ -468,16 +540,7 @@ class NStepReplayBuffer(ReplayBuffer):
 
     def _store(self, steps: list[dict[str, np.ndarray]]) -> None:
         arrays = {k: np.stack([s[k] for s in steps]) for k in _FIELDS}
-        out = n_step_transitions(arrays, np.zeros(len(steps), np.int64), self.n, self.gamma)
-        m = len(steps)
-        if m > self.capacity:
-            out = {k: v[-self.capacity:] for k, v in out.items()}
-            m = self.capacity
-        idx = (self._next + np.arange(m)) % self.capacity
-        for k, v in out.items():
-            self._arrays[k][idx] = v
-        self._next = int((self._next + m) % self.capacity)
-        self._size = min(self._size + m, self.capacity)
+        self._put(n_step_transitions(arrays, np.zeros(len(steps), np.int64), self.n, self.gamma))
 
     def state_dict(self) -> dict[str, Any]:
         """As :meth:`ReplayBuffer.state_dict`, with the discounts; the episodes still open

@@ -229,6 +229,17 @@ class OnlineConfig:
     epsilon_start: float = 0.8
     epsilon_decay: float = 0.01
     epsilon_min: float = 0.1
+    priority_alpha: float = 0.0
+    """Prioritized replay (Schaul et al. 2016, proportional): 0 (the paper) samples the
+    buffer uniformly; ``> 0`` draws transition ``i`` with probability ``p_i^alpha / sum_j
+    p_j^alpha``, ``p_i`` its last ``|Q_tot - y| + priority_eps``, and weights its loss by the
+    importance weight ``(n P(i))^-priority_beta`` over the batch's largest
+    (:class:`~vdmadrl.marl.buffer.ReplayBuffer`; Schaul et al.'s alpha 0.6, beta 0.4 -> 1;
+    here beta is constant). Feed-forward agents only."""
+    priority_beta: float = 0.4
+    """Exponent of the importance weights (1: the sampling bias fully corrected)."""
+    priority_eps: float = 1e-3
+    """Added to ``|Q_tot - y|``: no transition's chance is 0."""
 
     def __post_init__(self) -> None:
         for name in ("n_epochs", "batch_size", "buffer_capacity"):
@@ -246,6 +257,10 @@ class OnlineConfig:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if not self.epsilon_decay >= 0:
             raise ValueError(f"epsilon_decay must be >= 0, got {self.epsilon_decay}")
+        within("priority_alpha", self.priority_alpha, 0.0, 10.0)
+        within("priority_beta", self.priority_beta, 0.0, 1.0)
+        if not self.priority_eps > 0:
+            raise ValueError(f"priority_eps must be > 0, got {self.priority_eps}")
         within("n_epochs", self.n_epochs, 1, 100_000)
         within("updates_per_case", self.updates_per_case, 0, 100_000)
         within("batch_size", self.batch_size, 1, MAX_BATCH)

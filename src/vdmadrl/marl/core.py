@@ -110,6 +110,9 @@ class StackedLearner:
             self._b_names = [n for n, _ in named]
             self._b_layout = _Layout([tuple(v.shape) for _, v in named])
         self._fns: dict[Any, Callable[..., Any]] = {}
+        self.last_td_abs: torch.Tensor | None = None
+        """``(R, B)`` each sampled transition's ``|Q_tot - y|`` in the last :meth:`update`
+        when its batches carried importance weights (prioritized replay), else None."""
         self._place(device if device is not None else next(t.nets.parameters()).device,
                     adopt=True)
 
@@ -405,6 +408,7 @@ class StackedLearner:
             warnings.filterwarnings("ignore", message="grad and param do not obey")
             total.backward()
         grad_norm = self._step(runs, self.flat_grad)
+        self.last_td_abs = metrics.pop("td_abs", None)
         cols = {"loss": loss.detach(), **{k: metrics.pop(k) for k in
                                           ("td_loss", "q_tot_mean", "target_mean", "td_abs_mean")},
                 "grad_norm": grad_norm, **metrics}

@@ -159,6 +159,7 @@ def mixing_loss(mixer: Mixer, target_mixer: Mixer, batch: TransitionBatch, q: to
     cfg, cls = config, mixer_cls
     k = avail_actions.shape[1]
     s, a, la, s2, mask = batch.state, batch.actions, batch.last_actions, batch.next_state, batch.mask
+    is_w = batch.weight  # prioritized replay's importance weights (None: uniform replay)
     a_oh = one_hot(a, k)
     chosen = q.gather(2, a.unsqueeze(2)).squeeze(2)              # (B, N)
     max_now, greedy_now = masked_q(q.detach(), avail_actions).max(dim=-1)  # (B, N)
@@ -185,12 +186,12 @@ def mixing_loss(mixer: Mixer, target_mixer: Mixer, batch: TransitionBatch, q: to
                               if cls.weighting_needs_central_greedy else None)
         w = cls.weighting(q_tot, y, is_greedy=(a == greedy_now).all(dim=1),
                           central_target_greedy=central_greedy, alpha=cfg.wqmix_alpha)
-        td = losses.td_loss(q_tot, y, weights=w, mask=mask)
-        central_loss = losses.td_loss(q_star, y, mask=mask)
+        td = losses.td_loss(q_tot, y, weights=w if is_w is None else w * is_w, mask=mask)
+        central_loss = losses.td_loss(q_star, y, weights=is_w, mask=mask)
         loss = td + central_loss
         metrics.update(central_loss=central_loss, weight_mean=losses.masked_mean(w, mask))
     else:
-        td = losses.td_loss(q_tot, y, mask=mask)
+        td = losses.td_loss(q_tot, y, weights=is_w, mask=mask)
         loss = td
     if cls.has_state_value:
         with torch.no_grad():
@@ -220,6 +221,8 @@ def mixing_loss(mixer: Mixer, target_mixer: Mixer, batch: TransitionBatch, q: to
            "target_mean": losses.masked_mean(y, mask),
            "td_abs_mean": losses.masked_mean((q_tot_d - y).abs(), mask)}
     out.update({name: v.detach() for name, v in metrics.items()})
+    if is_w is not None:  # the new priorities of the sampled transitions
+        out["td_abs"] = (q_tot_d - y).abs()
     return loss, out
 
 

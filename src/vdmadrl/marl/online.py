@@ -350,7 +350,8 @@ def train_online_stacked(env: BatchedEnv | Sequence[BatchedEnv], learner: Stacke
     if len(generators) != r:
         raise ValueError(f"need one OnlineGenerators per run ({r})")
     bufs = list(buffers) if buffers is not None else [
-        replay_buffer(learner.config, config.buffer_capacity, envs.state_dim, envs.n_agents)
+        replay_buffer(learner.config, config.buffer_capacity, envs.state_dim, envs.n_agents,
+                      config)
         for _ in range(r)]
     for buf in bufs:
         check_data(learner.config, buf)
@@ -393,7 +394,13 @@ def train_online_stacked(env: BatchedEnv | Sequence[BatchedEnv], learner: Stacke
         for k in range(max(n_up.values(), default=0)):
             batches = [bufs[i].sample(config.batch_size, generators[i].replay)
                        if n_up.get(i, 0) > k else None for i in range(r)]
-            for i, m in enumerate(learner.update(batches)):
+            metrics = learner.update(batches)
+            if learner.last_td_abs is not None:  # prioritized replay: the new priorities
+                td_abs = learner.last_td_abs.cpu().numpy()
+                for i, b in enumerate(batches):
+                    if b is not None:
+                        bufs[i].update_priorities(td_abs[i])
+            for i, m in enumerate(metrics):
                 if m is not None and on_update is not None:
                     st = sts[i]
                     on_update(i, {"update": int(learner.n_updates[i]), "epoch": st.epoch,

@@ -434,15 +434,23 @@ def load_learner(path: str | Path) -> Learner | RecurrentLearner:
 
 
 def replay_buffer(config: LearnerConfig, capacity: int, state_dim: int,
-                  n_agents: int) -> ReplayBuffer | SequenceBuffer:
-    """The online replay of the agent type: transitions (``"mlp"``) or episodes (``"gru"``)."""
+                  n_agents: int, online: Any = None) -> ReplayBuffer | SequenceBuffer:
+    """The online replay of the agent type: transitions (``"mlp"``; n-step ones with
+    ``config.n_step > 1``, by priority with ``online.priority_alpha > 0``, ``online`` an
+    :class:`~vdmadrl.marl.config.OnlineConfig`) or episodes (``"gru"``)."""
+    alpha = 0.0 if online is None else online.priority_alpha
     if config.agent == "gru":
+        if alpha > 0:
+            raise ValueError("priority_alpha > 0 (prioritized replay) is not implemented for "
+                             "agent='gru'; keep 0 or use agent='mlp'")
         return SequenceBuffer(capacity, state_dim, n_agents,
                               sequence_length=config.sequence_length, burn_in=config.burn_in)
+    prio = ({} if alpha == 0 else {"priority_alpha": alpha, "priority_beta": online.priority_beta,
+                                   "priority_eps": online.priority_eps})
     if config.n_step > 1:
         return NStepReplayBuffer(capacity, state_dim, n_agents, n=config.n_step,
-                                 gamma=config.gamma)
-    return ReplayBuffer(capacity, state_dim, n_agents)
+                                 gamma=config.gamma, **prio)
+    return ReplayBuffer(capacity, state_dim, n_agents, **prio)
 
 
 def offline_dataset(transitions: Any, config: LearnerConfig) -> TransitionSet | SequenceSet:
