@@ -6,7 +6,7 @@ A measurement, not a second implementation to train with. For each mixer and eac
    n_actions=5, state_dim=15, config=LearnerConfig(mixer=NAME), seeds=range(R))``, with one
    replay of 10,000 random transitions per run (``benchmarks/train_throughput.py``'s
    ``_filled_buffer``) and minibatches of 128;
-2. copies every run's parameters (``StackedLearner.run_state_dict``: agents, mixer and their
+2. copies every run's parameters (``LearnerCore.run_state_dict``: agents, mixer and their
    targets) into a JAX pytree of ``(R, ...)`` arrays and runs the same update there: the
    feed-forward agents and the mixer (``learner.mixing_loss``'s terms for VDN, QMIX-style,
    CW-/OW-QMIX and QPLEX), the double-Q target (online agents pick ``u'``, targets value it),
@@ -20,7 +20,7 @@ A measurement, not a second implementation to train with. For each mixer and eac
    moved in those 5 updates;
 4. times both, in alternating blocks within this process (so a load that comes and goes
    falls on both), by process CPU time, each side sampling its R minibatches and taking one
-   step per iteration (the torch side is ``StackedLearner.update``, metrics returned as
+   step per iteration (the torch side is ``LearnerCore.update``, metrics returned as
    floats; the JAX side fetches its metrics to the host every step as well). Compile time
    (the first call: trace + XLA compile + one step) is reported apart.
 

@@ -26,7 +26,7 @@ is the figure to report once those files exist.
     .venv/bin/python benchmarks/train_throughput.py --stacked 1,3,5
 
 ``--stacked 1,3,5`` measures instead the aggregate gradient updates/s of R runs (seeds) of
-each mixer trained as one stacked model (:class:`vdmadrl.marl.core.StackedLearner`,
+each mixer trained as one stacked model (:class:`vdmadrl.marl.core.LearnerCore`,
 one ``vmap``-ed step for all R) against the same runs trained one after another (one
 ``Learner`` at a time: its updates/s is the aggregate), and prints their ratio.
 
@@ -78,7 +78,7 @@ import torch
 
 from vdmadrl.marl.buffer import ReplayBuffer
 from vdmadrl.marl.config import LearnerConfig, OnlineConfig
-from vdmadrl.marl.core import StackedLearner
+from vdmadrl.marl.core import LearnerCore
 from vdmadrl.marl.games import ToyBatchedEnv
 from vdmadrl.marl.learner import Learner
 from vdmadrl.marl.mixers import MIXERS
@@ -165,7 +165,7 @@ def _filled_buffer(rng: np.random.Generator, state_dim: int, n_actions: int) -> 
     return buf
 
 
-def _wrap_loss(st: StackedLearner, how: str) -> None:
+def _wrap_loss(st: LearnerCore, how: str) -> None:
     """Run ``st``'s vmapped loss under ``torch.compile`` (``how="compile"``) or bfloat16
     autocast (``"bf16"``); ``"eager"`` leaves it as it is."""
     if how == "eager":

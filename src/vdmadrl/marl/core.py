@@ -2,7 +2,7 @@
 
 Every learner trains here. A :class:`~vdmadrl.marl.learner.Learner` (feed-forward agents) or
 a :class:`~vdmadrl.marl.recurrent.RecurrentLearner` (GRU agents) is the model of one run;
-its training state lives in a :class:`StackedLearner`, a core of one run that the learner
+its training state lives in a :class:`LearnerCore`, a core of one run that the learner
 makes for itself (so ``Learner.update(batch)`` is the ``R = 1`` case), or of the ``R`` runs
 (the seeds of one mixer x mode x department) that a stacked training adopts. The core holds:
 
@@ -29,8 +29,8 @@ products of ``vmap`` round differently from the plain ones (``tests/marl/test_ve
 states by how much).
 
 The rows live on one device (``device``, CPU by default; ``TrainConfig.device`` picks it for a
-run): batches are moved there at each step, and :meth:`StackedLearner.to` moves the rows and
-the learners' modules together. :meth:`StackedLearner.run_state_dict` is always on the CPU.
+run): batches are moved there at each step, and :meth:`LearnerCore.to` moves the rows and
+the learners' modules together. :meth:`LearnerCore.run_state_dict` is always on the CPU.
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ from torch.func import functional_call, vmap
 from vdmadrl.marl import losses
 from vdmadrl.marl.config import config_to_dict
 
-__all__ = ["FORMAT", "StackedLearner"]
+__all__ = ["FORMAT", "LearnerCore"]
 
 FORMAT = 1
 """The format of a learner's state dict (``model.pt``, a checkpoint's ``learner``)."""
@@ -59,7 +59,7 @@ _BETAS = (0.9, 0.999)  # torch.optim.Adam's defaults
 _MODULES = ("agents", "mixer", "target_agents", "target_mixer")
 
 
-class StackedLearner:
+class LearnerCore:
     """The training state of ``R`` learners of one configuration (different seeds), trained
     by one step.
 
@@ -83,7 +83,7 @@ class StackedLearner:
     def __init__(self, learners: Sequence[Any], *, device: str | torch.device | None = None):
         learners = list(learners)
         if not learners:
-            raise ValueError("a StackedLearner needs at least one learner")
+            raise ValueError("a LearnerCore needs at least one learner")
         if len({id(lr) for lr in learners}) != len(learners):
             raise ValueError("a learner can hold one row of a core only: the learners repeat")
         t = learners[0]
@@ -116,9 +116,9 @@ class StackedLearner:
         self._place(device if device is not None else next(t.nets.parameters()).device,
                     adopt=True)
 
-    def __deepcopy__(self, memo: dict[int, Any]) -> StackedLearner:
+    def __deepcopy__(self, memo: dict[int, Any]) -> LearnerCore:
         """A core of copies of the learners (each copied with its training state)."""
-        new = StackedLearner([copy.deepcopy(lr, memo) for lr in self._learners],
+        new = LearnerCore([copy.deepcopy(lr, memo) for lr in self._learners],
                              device=self.device)
         memo[id(self)] = new
         return new
@@ -212,7 +212,7 @@ class StackedLearner:
                     _set_param(lr.behaviour, n, v[0], grad=b_grads[n][0])
             lr._core, lr._row = self, i
 
-    def to(self, device: str | torch.device) -> StackedLearner:
+    def to(self, device: str | torch.device) -> LearnerCore:
         """Move the rows, the optimiser state and the learners' modules to ``device``."""
         if torch.device(device) != self.device:
             self._place(device, adopt=False)

@@ -22,7 +22,7 @@ select the loss terms; nothing here branches on a mixer's name:
   argmax that picks ``u'`` in the target, and :meth:`Learner.greedy_actions`, only range over
   the levels with ``pi_b(u|s) / max_u pi_b(u|s) >= tau`` (:meth:`Learner.support`, which
   :func:`td_loss` takes as its ``allowed`` mask; the behaviour model's own step is in the
-  core's step (:meth:`vdmadrl.marl.core.StackedLearner.update`), after the Q step, on the
+  core's step (:meth:`vdmadrl.marl.core.LearnerCore.update`), after the Q step, on the
   support it computed before it). The
   per-agent maxima that define Q_tot (QPLEX's ``max_agent_qs``) and the mixers' own greedy
   actions at ``s`` (WQMIX's weights, QTRAN's ``L_opt``) stay unfiltered: they are part of
@@ -46,7 +46,7 @@ from vdmadrl.io import damaged, load_torch, save_torch
 from vdmadrl.marl import losses
 from vdmadrl.marl.buffer import TransitionBatch
 from vdmadrl.marl.config import LearnerConfig, config_from_dict
-from vdmadrl.marl.core import FORMAT, StackedLearner
+from vdmadrl.marl.core import FORMAT, LearnerCore
 from vdmadrl.marl.losses import bcq_behaviour_loss, bcq_support, masked_q
 from vdmadrl.marl.mixers import Mixer, make_mixer, mixer_class
 from vdmadrl.marl.networks import AgentQNetworks
@@ -232,7 +232,7 @@ class LearnerBase:
     """What every learner holds and does, whatever its agents: the mixer and the targets, the
     available levels, acting, the joint tables and the checkpoint; its training state (the
     optimiser, the step with its clip and target updates, the counter) lives in the learner
-    core (:class:`~vdmadrl.marl.core.StackedLearner`), of this run alone unless a stacked
+    core (:class:`~vdmadrl.marl.core.LearnerCore`), of this run alone unless a stacked
     training adopted it, and its modules are views of that core's row. Subclasses set
     ``agent`` (the ``LearnerConfig.agent`` they hold) and ``loss_fn`` (their pure loss), and
     build their agents in :meth:`_make_agents`.
@@ -279,7 +279,7 @@ class LearnerBase:
         self.nets = LearnerNets(self.agents, self.mixer, self.target_agents, self.target_mixer,
                                 loss=type(self).loss_fn)
         self._joint: torch.Tensor | None = None
-        self._core: StackedLearner | None = None
+        self._core: LearnerCore | None = None
         self._row = 0
 
     def _make_agents(self) -> nn.Module:
@@ -304,20 +304,20 @@ class LearnerBase:
 
     # ------------------------------------------------------------------ the core
     @property
-    def core(self) -> StackedLearner:
+    def core(self) -> LearnerCore:
         """The learner core that holds this run's training state (made on first use: a core
         of this run alone)."""
         if self._core is None:
-            StackedLearner([self])  # adopts self: sets _core and _row
+            LearnerCore([self])  # adopts self: sets _core and _row
         assert self._core is not None
         return self._core
 
-    def alone(self) -> StackedLearner:
+    def alone(self) -> LearnerCore:
         """A core of this run alone: :attr:`core` when it holds one run; otherwise this run
         leaves the stacked core that adopted it for a core of its own (its state copied; the
         stacked core no longer trains it)."""
         if self.core.n_runs != 1:
-            StackedLearner([self])
+            LearnerCore([self])
         return self.core
 
     @property
@@ -392,7 +392,7 @@ class LearnerBase:
 
     def gradients(self) -> dict[str, torch.Tensor]:
         """The gradient of the last :meth:`update`, clipped, by parameter name
-        (:meth:`StackedLearner.gradients <vdmadrl.marl.core.StackedLearner.gradients>`)."""
+        (:meth:`LearnerCore.gradients <vdmadrl.marl.core.LearnerCore.gradients>`)."""
         return self.core.gradients(self._row)
 
     def hard_update_targets(self) -> None:

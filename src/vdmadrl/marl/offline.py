@@ -23,7 +23,7 @@ import numpy as np
 
 from vdmadrl.marl.buffer import TransitionSet
 from vdmadrl.marl.config import OfflineConfig
-from vdmadrl.marl.core import StackedLearner
+from vdmadrl.marl.core import LearnerCore
 from vdmadrl.marl.learner import Learner
 from vdmadrl.marl.recurrent import RecurrentLearner, check_data
 from vdmadrl.marl.sequences import SequenceSet
@@ -33,10 +33,10 @@ __all__ = ["train_offline", "train_offline_stacked"]
 
 def train_offline_stacked(transitions: TransitionSet | SequenceSet
                           | Sequence[TransitionSet | SequenceSet],
-                          learner: StackedLearner, config: OfflineConfig, *,
+                          learner: LearnerCore, config: OfflineConfig, *,
                           rngs: Sequence[np.random.Generator],
                           on_update: Callable[[int, dict[str, float]], None] | None = None,
-                          ) -> StackedLearner:
+                          ) -> LearnerCore:
     """Train every run of the learner core until its ``n_updates`` reaches
     ``config.n_updates`` (so a restored run resumes): each run draws its minibatches from its
     own ``rngs[r]`` (and its own transitions when a sequence is given).

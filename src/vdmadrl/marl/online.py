@@ -19,7 +19,7 @@ replay is a :class:`~vdmadrl.marl.sequences.SequenceBuffer` of whole episodes, s
 ``batch_size`` chunks.
 
 The loop and the rollout are written once, for the ``R >= 1`` runs of a learner core
-(:class:`~vdmadrl.marl.core.StackedLearner`: the seeds of one mixer x mode, each with its
+(:class:`~vdmadrl.marl.core.LearnerCore`: the seeds of one mixer x mode, each with its
 own envs or slots, cases, generators and buffer): :func:`train_online_stacked` and
 :func:`rollout_round_stacked`; :func:`train_online` and :func:`rollout_round` are their
 ``R = 1`` case for one learner.
@@ -36,7 +36,7 @@ import torch
 
 from vdmadrl.marl.buffer import ReplayBuffer
 from vdmadrl.marl.config import OnlineConfig
-from vdmadrl.marl.core import StackedLearner
+from vdmadrl.marl.core import LearnerCore
 from vdmadrl.marl.learner import Learner
 from vdmadrl.marl.recurrent import RecurrentLearner, check_data, replay_buffer
 from vdmadrl.marl.sequences import SequenceBuffer
@@ -208,7 +208,7 @@ class _Envs:
                 np.asarray(te).reshape(shape)[runs], np.asarray(tr).reshape(shape)[runs])
 
 
-def rollout_round_stacked(envs: BatchedEnv | Sequence[BatchedEnv], learner: StackedLearner,
+def rollout_round_stacked(envs: BatchedEnv | Sequence[BatchedEnv], learner: LearnerCore,
                           runs: list[int], case_ids: np.ndarray, active: np.ndarray, *,
                           config: OnlineConfig, first_episode: np.ndarray,
                           rngs: list[np.random.Generator], env_seeds: list[int],
@@ -311,7 +311,7 @@ def check_online_inputs(env: Any, learner: Any, case_ids: np.ndarray) -> np.ndar
     return case_ids
 
 
-def train_online_stacked(env: BatchedEnv | Sequence[BatchedEnv], learner: StackedLearner,
+def train_online_stacked(env: BatchedEnv | Sequence[BatchedEnv], learner: LearnerCore,
                          case_ids: np.ndarray, config: OnlineConfig, *,
                          generators: Sequence[OnlineGenerators],
                          buffers: Sequence[ReplayBuffer | SequenceBuffer] | None = None,

@@ -45,7 +45,7 @@ from torch import nn
 from vdmadrl.io import damaged, load_torch
 from vdmadrl.marl.buffer import NStepReplayBuffer, ReplayBuffer, TransitionBatch, TransitionSet
 from vdmadrl.marl.config import LearnerConfig, config_from_dict
-from vdmadrl.marl.core import StackedLearner
+from vdmadrl.marl.core import LearnerCore
 from vdmadrl.marl.learner import Learner, LearnerBase, LearnerNets, mixing_loss
 from vdmadrl.marl.networks import GroupedLinear, one_hot_actions
 from vdmadrl.marl.sequences import SequenceBatch, SequenceBuffer, SequenceSet
@@ -399,13 +399,13 @@ def make_learner(*, n_agents: int, n_actions: int, state_dim: int, config: Learn
 
 
 def make_stacked(*, n_agents: int, n_actions: int, state_dim: int, config: LearnerConfig,
-                 seeds: Sequence[int], device: str | torch.device | None = None) -> StackedLearner:
+                 seeds: Sequence[int], device: str | torch.device | None = None) -> LearnerCore:
     """The learner core of ``len(seeds)`` fresh learners of ``config.agent``'s kind, run ``r``
     starting exactly as ``make_learner(..., seed=seeds[r])``."""
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("seeds must name at least one run")
-    return StackedLearner([make_learner(n_agents=n_agents, n_actions=n_actions,
+    return LearnerCore([make_learner(n_agents=n_agents, n_actions=n_actions,
                                         state_dim=state_dim, config=config, seed=s)
                            for s in seeds], device=device)
 

@@ -51,7 +51,7 @@ import numpy as np
 from vdmadrl.io import damaged, load_torch, read_json, save_torch, write_json, write_text
 from vdmadrl.marl.buffer import TransitionSet
 from vdmadrl.marl.config import TrainConfig, config_from_dict, config_to_dict
-from vdmadrl.marl.core import StackedLearner
+from vdmadrl.marl.core import LearnerCore
 from vdmadrl.marl.learner import Learner
 from vdmadrl.marl.offline import train_offline_stacked
 from vdmadrl.marl.online import BatchedEnv, OnlineGenerators, OnlineState, train_online_stacked
@@ -288,7 +288,7 @@ class _RunFiles:
                                     dims["state_dim"], dims["n_agents"])
         self.online_state = OnlineState()
 
-    def restore(self, core: StackedLearner, run: int) -> None:
+    def restore(self, core: LearnerCore, run: int) -> None:
         if self.checkpoint is not None:
             try:
                 core.load_run(run, self.checkpoint["learner"])
@@ -310,7 +310,7 @@ class _RunFiles:
                                purge_step=n_done + 1 if self.checkpoint else None)
         self.last_ckpt = n_done
 
-    def save_checkpoint(self, core: StackedLearner, run: int) -> None:
+    def save_checkpoint(self, core: LearnerCore, run: int) -> None:
         for h in (self.metrics, self.episodes, self.values):
             h.flush()
         state = {"dims": self.dims, "learner": core.run_state_dict(run),
