@@ -262,8 +262,8 @@ def rollout_round_stacked(envs: BatchedEnv | Sequence[BatchedEnv], learner: Lear
         next_state, reward, terminated, truncated = envs.step(runs, actions, stepping)
         for j in np.flatnonzero(stepping):
             lv = live[j]
-            rows = ({"episode": episode_idx[j][lv]} if buffers[j].needs_episode  # sequences,
-                    else {})                                                   # n-step
+            needs = getattr(buffers[j], "needs_episode", False)  # sequences, n-step replay
+            rows = {"episode": episode_idx[j][lv]} if needs else {}
             buffers[j].add(state=state[j][lv], actions=actions[j][lv], last_actions=last[j][lv],
                            reward=reward[j][lv], next_state=next_state[j][lv],
                            terminated=terminated[j][lv], truncated=truncated[j][lv], **rows)
