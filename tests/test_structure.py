@@ -35,7 +35,13 @@ def test_no_import_cycle():
     """Module-level imports between vdmadrl modules form a DAG (a package's __init__ counts
     as importing what it imports)."""
     files = {_module(p): p for p in SRC.rglob("*.py")}
-    graph = {m: {i for i in _top_level_imports(p) if i in files and i != m} for m, p in files.items()}
+    _assert_acyclic({m: {i for i in _top_level_imports(p) if i in files and i != m}
+                     for m, p in files.items()})
+
+
+def _assert_acyclic(graph: dict[str, set[str]]) -> None:
+    """Depth-first search of ``module -> modules it imports``; an AssertionError naming the
+    first cycle found."""
     state: dict[str, int] = {}
     path: list[str] = []
 
@@ -44,8 +50,7 @@ def test_no_import_cycle():
         path.append(m)
         for n in sorted(graph[m]):
             if state.get(n) == 1:
-                cycle = [*path[path.index(n):], n]
-                raise AssertionError("import cycle: " + " -> ".join(cycle))
+                raise AssertionError("import cycle: " + " -> ".join([*path[path.index(n):], n]))
             if n not in state:
                 visit(n)
         path.pop()
@@ -152,24 +157,8 @@ def test_no_cycle_through_function_level_imports():
             target = target.rpartition(".")[0]
         return target
 
-    graph = {m: {resolve(t) for _, t in _all_imports(p)} - {m, ""} for m, p in files.items()}
-    state: dict[str, int] = {}
-    path: list[str] = []
-
-    def visit(m: str) -> None:
-        state[m] = 1
-        path.append(m)
-        for n in sorted(graph[m]):
-            if state.get(n) == 1:
-                raise AssertionError("import cycle: " + " -> ".join([*path[path.index(n):], n]))
-            if n not in state:
-                visit(n)
-        path.pop()
-        state[m] = 2
-
-    for m in sorted(graph):
-        if m not in state:
-            visit(m)
+    _assert_acyclic({m: {resolve(t) for _, t in _all_imports(p)} - {m, ""}
+                     for m, p in files.items()})
 
 
 # --------------------------------------------------------------------------------------

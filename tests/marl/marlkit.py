@@ -49,3 +49,38 @@ def one_step_batch(b: int = 1, *, reward: float = 0.0, terminated: bool = False,
         state=np.zeros((b, 3)), actions=np.zeros((b, 2)), last_actions=np.full((b, 2), -1),
         reward=np.full(b, reward), next_state=np.zeros((b, 3)), terminated=np.full(b, terminated),
         truncated=np.full(b, truncated))
+
+
+def online_alone_and_stacked(cfg: LearnerConfig, online, cases: np.ndarray,
+                             seeds: tuple[int, ...] = (3, 4)):
+    """Online training on the toy env (2 slots) of one run per seed alone, then the same
+    runs stacked in one learner core. Returns ``(alone, buffers, stacked)``: each run's
+    ``on_update`` rows alone, its replay buffer alone, and its rows stacked."""
+    from vdmadrl.marl.games import ToyBatchedEnv
+    from vdmadrl.marl.learner import Learner
+    from vdmadrl.marl.online import OnlineGenerators, train_online, train_online_stacked
+    from vdmadrl.marl.recurrent import make_stacked, replay_buffer
+
+    alone, buffers = [], []
+    for s in seeds:
+        rows: list[dict] = []
+        buf = replay_buffer(cfg, online.buffer_capacity, 3, 2, online)
+        lr = Learner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seed=s)
+        train_online(ToyBatchedEnv(2), lr, cases, online, buffer=buf,
+                     generators=OnlineGenerators.from_seed(s), on_update=rows.append)
+        alone.append(rows)
+        buffers.append(buf)
+    core = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=list(seeds))
+    stacked: list[list[dict]] = [[] for _ in seeds]
+    train_online_stacked([ToyBatchedEnv(2) for _ in seeds], core, cases, online,
+                         generators=[OnlineGenerators.from_seed(s) for s in seeds],
+                         on_update=lambda r, row: stacked[r].append(row))
+    return alone, buffers, stacked
+
+
+def assert_rows_close(want: list[dict], got: list[dict], rel: float = 1e-5) -> None:
+    """The same updates with the same metrics, to ``rel`` (float rounding of R runs)."""
+    assert len(got) == len(want)
+    for w, g in zip(want, got, strict=True):
+        assert w.keys() == g.keys()
+        assert all(abs(w[k] - g[k]) <= rel * max(1.0, abs(w[k])) for k in w), (w, g)

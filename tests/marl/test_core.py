@@ -167,15 +167,20 @@ def test_a_run_that_sits_out_keeps_its_own_optimizer_step():
         stacked.update([batch()])
 
 
-def test_learner_round_trip_through_the_stack(tmp_path):
-    """learner(r) / load_run(r) carry parameters, targets, Adam state and counters."""
-    cfg = small("qtran")
+def _saved_and_fresh(cfg, tmp_path):
+    """A stack of seeds 5, 6 after 4 updates on one batch (run 1 saved as ``m.pt``), a fresh
+    stack of the same seeds, and the batch."""
     b = random_batch(1, 8, terminated=None, truncated=None)
     st = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[5, 6])
     for _ in range(4):
         st.update([b, b])
     st.learner(1).save(tmp_path / "m.pt")
-    other = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[5, 6])
+    return st, make_stacked(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[5, 6]), b
+
+
+def test_learner_round_trip_through_the_stack(tmp_path):
+    """learner(r) / load_run(r) carry parameters, targets, Adam state and counters."""
+    st, other, b = _saved_and_fresh(small("qtran"), tmp_path)
     other.load_run(1, Learner.load(tmp_path / "m.pt").state_dict())
     assert torch.equal(other.flat[1], st.flat[1]) and torch.equal(other.target_flat[1],
                                                                    st.target_flat[1])
@@ -242,13 +247,7 @@ def test_stacked_bcq_pair_matches_each_run_alone(mixer, last_action, clinician_s
 def test_stacked_bcq_round_trip(tmp_path):
     """A stacked BCQ run saved as a Learner and loaded into another stack carries its
     behaviour model, its Adam state and step count; both continue alike."""
-    cfg = small("qmix", bcq_threshold=0.3, bcq_hidden=(16,))
-    b = random_batch(1, 8, terminated=None, truncated=None)
-    st = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[5, 6])
-    for _ in range(4):
-        st.update([b, b])
-    st.learner(1).save(tmp_path / "m.pt")
-    other = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[5, 6])
+    st, other, b = _saved_and_fresh(small("qmix", bcq_threshold=0.3, bcq_hidden=(16,)), tmp_path)
     assert not torch.equal(other.b_flat[1], st.b_flat[1])
     other.load_run(1, Learner.load(tmp_path / "m.pt").state_dict())
     assert torch.equal(other.b_flat[1], st.b_flat[1]) and other.b_steps[1] == 4

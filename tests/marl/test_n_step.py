@@ -174,33 +174,18 @@ def test_online_n_step_training_stacked_matches_each_run_alone():
     """Online on the toy env with n = 3: the rollout hands each row's episode to the n-step
     replay, the targets use the stored factors (the target mean differs from n = 1's on
     the same seed), and two runs stacked give each run's numbers alone."""
+    from marlkit import assert_rows_close, online_alone_and_stacked
+
     from vdmadrl.marl.config import OnlineConfig
-    from vdmadrl.marl.games import ToyBatchedEnv
-    from vdmadrl.marl.online import OnlineGenerators, train_online, train_online_stacked
-    from vdmadrl.marl.recurrent import make_stacked
 
     online = OnlineConfig(n_epochs=1, batch_size=16, updates_per_case=3, learning_starts=16,
                           buffer_capacity=500)
     cases = np.arange(4)
-
-    def alone(n: int, seed: int) -> list[dict]:
-        rows: list[dict] = []
-        cfg = LearnerConfig(mixer="qmix", agent_hidden=(16,), n_step=n)
-        lr = Learner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seed=seed)
-        train_online(ToyBatchedEnv(2), lr, cases, online,
-                     generators=OnlineGenerators.from_seed(seed), on_update=rows.append)
-        return rows
-
-    three, one = [alone(3, s) for s in (3, 4)], alone(1, 3)
+    cfg = LearnerConfig(mixer="qmix", agent_hidden=(16,), n_step=3)
+    three, _, stacked = online_alone_and_stacked(cfg, online, cases)
+    (one,), _, _ = online_alone_and_stacked(LearnerConfig(mixer="qmix", agent_hidden=(16,)),
+                                            online, cases, seeds=(3,))
     assert len(three[0]) == len(one) == 6  # 4 cases of ~11 steps: the second round updates
     assert [r["target_mean"] for r in three[0]] != [r["target_mean"] for r in one]
-    cfg = LearnerConfig(mixer="qmix", agent_hidden=(16,), n_step=3)
-    stacked = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[3, 4])
-    got: list[list[dict]] = [[], []]
-    train_online_stacked([ToyBatchedEnv(2), ToyBatchedEnv(2)], stacked, cases, online,
-                         generators=[OnlineGenerators.from_seed(s) for s in (3, 4)],
-                         on_update=lambda r, row: got[r].append(row))
     for r in range(2):
-        for w, g in zip(three[r], got[r], strict=True):
-            assert w.keys() == g.keys()
-            assert all(abs(w[k] - g[k]) <= 1e-5 * max(1.0, abs(w[k])) for k in w), (w, g)
+        assert_rows_close(three[r], stacked[r])

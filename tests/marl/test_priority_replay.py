@@ -132,9 +132,7 @@ def test_the_config_builds_a_prioritized_replay_and_online_training_uses_it():
     """``replay_buffer`` gives a prioritized (n-step) buffer for ``priority_alpha > 0``, GRU
     agents refuse it; online on the toy env, two runs stacked give each run's numbers alone
     and the buffer's priorities are no longer uniform."""
-    from vdmadrl.marl.games import ToyBatchedEnv
-    from vdmadrl.marl.online import OnlineGenerators, train_online, train_online_stacked
-    from vdmadrl.marl.recurrent import make_stacked
+    from marlkit import assert_rows_close, online_alone_and_stacked
 
     online = OnlineConfig(n_epochs=1, batch_size=16, updates_per_case=3, learning_starts=16,
                           buffer_capacity=500, priority_alpha=0.6)
@@ -144,23 +142,7 @@ def test_the_config_builds_a_prioritized_replay_and_online_training_uses_it():
     assert isinstance(nstep, NStepReplayBuffer) and nstep.alpha == 0.6
     with pytest.raises(ValueError, match="gru"):
         replay_buffer(LearnerConfig(agent="gru"), 10, 1, 2, online)
-    cases = np.arange(4)
-    want, bufs = [], []
-    for s in (3, 4):
-        rows: list[dict] = []
-        buf = replay_buffer(cfg, online.buffer_capacity, 3, 2, online)
-        lr = Learner(n_agents=2, n_actions=3, state_dim=3, config=cfg, seed=s)
-        train_online(ToyBatchedEnv(2), lr, cases, online, buffer=buf,
-                     generators=OnlineGenerators.from_seed(s), on_update=rows.append)
-        want.append(rows)
-        bufs.append(buf)
-    assert len(want[0]) == 6 and np.ptp(bufs[0].probabilities()) > 0
-    stacked = make_stacked(n_agents=2, n_actions=3, state_dim=3, config=cfg, seeds=[3, 4])
-    got: list[list[dict]] = [[], []]
-    train_online_stacked([ToyBatchedEnv(2), ToyBatchedEnv(2)], stacked, cases, online,
-                         generators=[OnlineGenerators.from_seed(s) for s in (3, 4)],
-                         on_update=lambda r, row: got[r].append(row))
+    alone, bufs, stacked = online_alone_and_stacked(cfg, online, np.arange(4))
+    assert len(alone[0]) == 6 and np.ptp(bufs[0].probabilities()) > 0
     for r in range(2):
-        assert len(got[r]) == len(want[r])
-        for w, g in zip(want[r], got[r], strict=True):
-            assert all(abs(w[k] - g[k]) <= 1e-5 * max(1.0, abs(w[k])) for k in w), (w, g)
+        assert_rows_close(alone[r], stacked[r])

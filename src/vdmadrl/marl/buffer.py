@@ -287,15 +287,11 @@ class TransitionSet:
             if k not in d:
                 raise ValueError(f"n_step > 1 needs the transitions' {k!r} (the rows' order)")
         case, step = np.asarray(d["caseid"]), np.asarray(d["step"])
-        arrays = {k: np.asarray(d[k]) for k in _FIELDS}
         run_start = np.r_[True, (case[1:] != case[:-1]) | (step[1:] != step[:-1] + 1)]
-        # a window never crosses a gap; a cut inside a case is treated as its end there
-        ends_here = np.r_[run_start[1:], True]
-        fake_end = ends_here & ~(arrays["terminated"] | arrays["truncated"])
-        cut = dict(arrays, truncated=arrays["truncated"] | fake_end)
-        out = n_step_transitions(cut, np.cumsum(run_start), n_step, gamma)
-        out["truncated"] = np.asarray(arrays["truncated"])[_bootstrap_rows(run_start, n_step)]
-        return cls(**out)
+        # each run of consecutive steps is an "episode" of n_step_transitions: a window
+        # stops at a gap and bootstraps from that row's own next state (not an end flag)
+        return cls(**n_step_transitions({k: np.asarray(d[k]) for k in _FIELDS},
+                                        np.cumsum(run_start), n_step, gamma))
 
     def __len__(self) -> int:
         return int(self._arrays["state"].shape[0])
@@ -332,15 +328,6 @@ class TransitionSet:
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         return _batch(self._arrays, rng.integers(0, len(self), size=batch_size))
-
-
-def _bootstrap_rows(run_start: np.ndarray, n: int) -> np.ndarray:
-    """The row each row's ``n``-step window ends at, windows cut at ``run_start``."""
-    t = len(run_start)
-    starts = np.flatnonzero(run_start)
-    last = np.repeat(np.r_[starts[1:], t] - 1, np.diff(np.r_[starts, t]))
-    rows = np.arange(t)
-    return rows + np.minimum(n, last - rows + 1) - 1
 
 
 def _valid_discount(discount: np.ndarray, t: int) -> np.ndarray:
@@ -384,6 +371,7 @@ class ReplayBuffer:
         self.capacity, self.state_dim, self.n_agents = capacity, state_dim, n_agents
         self.alpha, self.beta, self.eps = float(priority_alpha), float(priority_beta), float(priority_eps)
         self._priority = np.zeros(capacity) if self.alpha > 0 else None
+        """Each stored transition's ``p_i^alpha`` (raised once, when set)."""
         self._max_priority = 1.0
         self._last_idx: np.ndarray | None = None
         self._arrays = {
@@ -422,7 +410,7 @@ class ReplayBuffer:
         for k, v in rows.items():
             self._arrays[k][idx] = v
         if self._priority is not None:
-            self._priority[idx] = self._max_priority
+            self._priority[idx] = self._max_priority ** self.alpha
         self._next = int((self._next + m) % self.capacity)
         self._size = min(self._size + m, self.capacity)
 
@@ -435,10 +423,10 @@ class ReplayBuffer:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if self._priority is None:
             return _batch(self._arrays, rng.integers(0, self._size, size=batch_size))
-        prob = self.probabilities()
-        idx = np.minimum(np.searchsorted(np.cumsum(prob), rng.random(batch_size) * prob.sum(),
-                                         side="right"), self._size - 1)
-        w = (self._size * prob[idx]) ** -self.beta
+        cum = np.cumsum(self._priority[:self._size])  # one O(n) pass per draw of a batch
+        idx = np.minimum(np.searchsorted(cum, rng.random(batch_size) * cum[-1], side="right"),
+                         self._size - 1)
+        w = (self._size * self._priority[idx] / cum[-1]) ** -self.beta
         self._last_idx = idx
         batch = _batch(self._arrays, idx)
         return dataclasses.replace(batch, weight=torch.from_numpy((w / w.max()).astype(np.float32)))
@@ -448,7 +436,7 @@ class ReplayBuffer:
         p_j^alpha`` (uniform without priorities)."""
         if self._priority is None:
             return np.full(self._size, 1.0 / self._size)
-        p = self._priority[:self._size] ** self.alpha
+        p = self._priority[:self._size]
         return p / p.sum()
 
     def update_priorities(self, td_abs: np.ndarray) -> None:
@@ -462,7 +450,7 @@ class ReplayBuffer:
         if d.shape != self._last_idx.shape:
             raise ValueError(f"td_abs must be ({len(self._last_idx)},), got {d.shape}")
         p = d + self.eps
-        self._priority[self._last_idx] = p
+        self._priority[self._last_idx] = p ** self.alpha
         self._max_priority = max(self._max_priority, float(p.max()))
         self._last_idx = None
 
