@@ -14,6 +14,7 @@ Modules (import them directly; nothing is imported here):
 * :mod:`~vdmadrl.eval.evaluation`: the evaluation report: figures, reading, one builder;
 * :mod:`~vdmadrl.eval.ablation`: the ablation report of the robust-agent variants;
 * :mod:`~vdmadrl.eval.model_tables`: the tables of the stages before (models, funnel);
+* :mod:`~vdmadrl.eval.model_report`: `sim compare`'s files (CSVs, ``tables.md``, Figs. 5-7);
 * :mod:`~vdmadrl.eval.model_figures`: the figures of the data and the patient models;
 * :mod:`~vdmadrl.eval.report`: ``Report`` -> ``report.md`` and a self-contained ``report.html``.
 """

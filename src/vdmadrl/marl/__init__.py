@@ -8,7 +8,8 @@ Modules (import them directly; nothing is imported or run here):
 * :mod:`~vdmadrl.marl.losses`: TD targets, WQMIX weights, QTRAN penalties, CQL, BCQ;
 * :mod:`~vdmadrl.marl.learner`: ``Learner`` (a run's model) and ``td_loss``, the only TD logic;
 * :mod:`~vdmadrl.marl.core`: ``LearnerCore``, one optimiser step for ``R >= 1`` runs;
-* :mod:`~vdmadrl.marl.buffer`: ``TransitionBatch``, ``ReplayBuffer``, ``TransitionSet``;
+* :mod:`~vdmadrl.marl.buffer`: ``TransitionBatch``, ``ReplayBuffer`` (n-step, prioritized),
+  ``TransitionSet``;
 * :mod:`~vdmadrl.marl.online`: online training, the paper's Algorithm 1 on B cases at a time;
 * :mod:`~vdmadrl.marl.offline`: offline training from the recorded transitions;
 * :mod:`~vdmadrl.marl.recurrent`: GRU agents (``LearnerConfig.agent = "gru"``);
